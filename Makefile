@@ -9,7 +9,7 @@ export PYOPENGL_PLATFORM ?= egl
 .PHONY: install demo test test-slow bench clean-venv
 
 # Debian packages for headless MuJoCo rendering (EGL on Mesa's llvmpipe; OSMesa as a fallback).
-DEB_PKGS := libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libosmesa6 libglfw3
+DEB_PKGS := libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libosmesa6
 
 $(VENV)/.debs:
 	@if command -v apt-get >/dev/null 2>&1; then \

@@ -1,0 +1,172 @@
+"""``SimRobot``: the FR3 in MuJoCo behind the ``Robot`` interface, with the 1 kHz impedance loop.
+
+One control step (1 ms):
+    mj_step1                       positions, velocities, Jacobians, bias forces of the current state
+    tau_ext  <- contact-only joint torques (last solver result) -> joint-torque sensor -> estimator filter
+    tau      <- controller.compute(q, dq, x, x_dot, J, qfrc_bias)
+    mj_step2                       constraint solve and integration with ctrl = tau
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from terdagger.control._kernel import pose_from_site
+from terdagger.control import CartesianImpedanceController, ImpedanceGains, SafetyLimits, TargetReport, WrenchEstimator
+from terdagger.geometry import validate_pose
+from terdagger.robots.base import Robot, RobotState
+from terdagger.sim.sensors import JointTorqueSensor
+
+N_ARM = 7
+# mjtConstraint orders the contact types last (frictionless, pyramidal, elliptic)
+_FIRST_CONTACT_TYPE = int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS)
+assert _FIRST_CONTACT_TYPE == max(int(v) for v in mujoco.mjtConstraint.__members__.values()) - 2
+
+
+class SimRobot(Robot):
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        gains: ImpedanceGains | None = None,
+        limits: SafetyLimits | None = None,
+        torque_sensor: JointTorqueSensor | None = None,
+        filter_hz: float = 30.0,
+        q_nullspace: np.ndarray | None = None,
+        quat_ref: np.ndarray | None = None,
+    ) -> None:
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.control_dt_s = float(model.opt.timestep)
+        self.controller = CartesianImpedanceController(gains, limits, q_nullspace=q_nullspace, dt_s=self.control_dt_s)
+        self.sensor = torque_sensor
+        self.estimator = WrenchEstimator(N_ARM, self.control_dt_s, filter_hz)
+        self.tcp_site = model.site("tcp").id
+        self.quat_ref = np.array([0.0, 1.0, 0.0, 0.0]) if quat_ref is None else np.asarray(quat_ref, dtype=float)
+        if model.nv != N_ARM:
+            raise ValueError(f"SimRobot expects a model with exactly {N_ARM} dofs (the arm), got nv={model.nv}")
+        self._J = np.zeros((6, N_ARM))
+        self._jacp, self._jacr = self._J[:3], self._J[3:]  # mj_jacSite writes straight into J
+        self._quat = np.zeros(4)
+        self._pose = np.zeros(7)
+        self._zeros = np.zeros(N_ARM)
+        self._bind_views()
+
+    def _bind_views(self) -> None:
+        """Cache numpy views of fixed-size MjData fields (their buffers never move) for the 1 kHz loop."""
+        d = self.data
+        self._qpos, self._qvel, self._bias = d.qpos, d.qvel, d.qfrc_bias
+        self._qfrc_constraint, self._ctrl = d.qfrc_constraint, d.ctrl
+        self._tcp_xpos, self._tcp_xmat = d.site_xpos[self.tcp_site], d.site_xmat[self.tcp_site]
+
+    # --- state -------------------------------------------------------------------------------------------------
+    def reset_joints(self, q: np.ndarray) -> None:
+        """Put the arm at rest at ``q`` and start tracking the resulting TCP pose."""
+        mujoco.mj_resetData(self.model, self.data)
+        self._bind_views()
+        self.data.qpos[:N_ARM] = q
+        mujoco.mj_forward(self.model, self.data)
+        self.estimator.reset()
+        self.controller.reset(self.tcp_pose())
+
+    def _update_jacobian(self) -> np.ndarray:
+        mujoco.mj_jacSite(self.model, self.data, self._jacp, self._jacr, self.tcp_site)
+        return self._J
+
+    def tcp_pose(self) -> np.ndarray:
+        """TCP pose (7,), the quaternion on the hemisphere of ``quat_ref`` (continuous near the nominal pose)."""
+        return self._tcp_pose_into(np.empty(7))
+
+    def _tcp_pose_into(self, pose: np.ndarray) -> np.ndarray:
+        pose_from_site(self._tcp_xpos, self._tcp_xmat, self.quat_ref, pose)
+        return pose
+
+    def contact_joint_torques(self) -> np.ndarray:
+        """Joint torques produced by contacts only (the truth a joint-torque sensor would see as tau_ext)."""
+        d = self.data
+        nefc = d.nefc
+        if nefc == 0:
+            return self._zeros
+        types = d.efc_type[:nefc]
+        if types.min() >= _FIRST_CONTACT_TYPE:  # only contact rows: qfrc_constraint is contact-only
+            return self._qfrc_constraint
+        rows = types >= _FIRST_CONTACT_TYPE
+        J = d.efc_J[: nefc * self.model.nv].reshape(nefc, self.model.nv)
+        return (J[rows].T @ d.efc_force[:nefc][rows])[:N_ARM]
+
+    def read_state(self) -> RobotState:
+        d = self.data
+        J = self._update_jacobian()
+        dq = d.qvel[:N_ARM].copy()
+        return RobotState(
+            time_s=float(d.time),
+            q=d.qpos[:N_ARM].copy(),
+            dq=dq,
+            tau_j_nm=d.actuator_force[:N_ARM].copy(),
+            tau_ext_nm=self.estimator.tau_filtered_nm.copy(),
+            ee_pose=self.tcp_pose(),
+            ee_twist=J @ dq,
+            ee_wrench=self.estimator.wrench(J),
+            fault=self.controller.fault,
+        )
+
+    # --- commands ----------------------------------------------------------------------------------------------
+    def set_target(self, pose: np.ndarray) -> TargetReport:
+        return self.controller.set_target(pose)
+
+    def set_gains(self, gains: ImpedanceGains) -> None:
+        self.controller.set_gains(gains)
+
+    @property
+    def fault(self) -> str | None:
+        return self.controller.fault
+
+    def stop(self) -> None:
+        """Hold the current pose (target := current TCP pose)."""
+        self.controller.set_target(self.tcp_pose())
+
+    def control_step(self) -> None:
+        """One 1 ms step: sense, control, integrate."""
+        m, d = self.model, self.data
+        mujoco.mj_step1(m, d)
+        tau_ext = self.contact_joint_torques()
+        if self.sensor is not None:
+            tau_ext = self.sensor.read(tau_ext)
+        self.estimator.update(tau_ext)
+        mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self.tcp_site)
+        pose = self._tcp_pose_into(self._pose)
+        self._ctrl[:] = self.controller.compute(self._qpos, self._qvel, pose, self._J, self._bias)
+        mujoco.mj_step2(m, d)
+
+    def run(self, duration_s: float) -> None:
+        for _ in range(int(round(duration_s / self.control_dt_s))):
+            self.control_step()
+
+
+def solve_ik(model: mujoco.MjModel, pose: np.ndarray, q_init: np.ndarray, site: str = "tcp",
+             iters: int = 300, tol: float = 1e-7, damping: float = 1e-4) -> np.ndarray:
+    """Damped least-squares IK for the arm's 7 joints so that ``site`` reaches ``pose`` (7,)."""
+    from terdagger.geometry import orientation_error
+
+    pose = validate_pose(pose, "IK target")
+    data = mujoco.MjData(model)
+    q = np.asarray(q_init, dtype=np.float64).copy()
+    sid = model.site(site).id
+    jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+    quat = np.zeros(4)
+    lo, hi = model.jnt_range[:N_ARM, 0], model.jnt_range[:N_ARM, 1]
+    for _ in range(iters):
+        data.qpos[:N_ARM] = q
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_comPos(model, data)
+        mujoco.mju_mat2Quat(quat, data.site_xmat[sid])
+        err = np.concatenate([pose[:3] - data.site_xpos[sid], orientation_error(pose[3:], quat)])
+        if np.linalg.norm(err) < tol:
+            break
+        mujoco.mj_jacSite(model, data, jacp, jacr, sid)
+        J = np.vstack([jacp[:, :N_ARM], jacr[:, :N_ARM]])
+        dq = J.T @ np.linalg.solve(J @ J.T + damping * np.eye(6), err)
+        q = np.clip(q + dq, lo, hi)
+    else:
+        raise RuntimeError(f"IK did not converge to {pose} (residual {np.linalg.norm(err):.2e})")
+    return q
