@@ -1,0 +1,95 @@
+"""Residual policy: a small transformer encoder that outputs a bounded pose correction.
+
+    tokens = [CLS, Linear(x_t), Linear(A_hat_{t+1}), image tokens (one shared backbone)]   # (B, 3+Si, D)
+    out    = encoder(tokens + pos)  (2 layers, D = 256, 8 heads)                            # (B, 3+Si, D)
+    dA     = Linear(out[:, 0]) * residual_scale  = [dp (3) m, dr (3) rad]                   # (B, 6)
+
+The output layer is zero-initialised, so an untrained residual returns exactly ``dA = 0``.
+Composition (world frame): ``p = p_base + dp``, ``q = exp(dr) * q_base`` (:func:`compose_residual`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from terdagger import geometry
+from terdagger.policies.backbones import ImageTokenizer
+from terdagger.policies.config import ResidualConfig
+from terdagger.policies.cvae import _encoder
+from terdagger.policies.normalization import Normalizer
+
+
+class ResidualModel(nn.Module):
+    def __init__(self, config: ResidualConfig) -> None:
+        super().__init__()
+        self.config = config
+        c = config
+        d = c.d_model
+        self.normalizer = Normalizer()
+        self.images = ImageTokenizer(c.backbone, c.cnn_channels, len(c.cameras), d, c.image_hw, shared=True)
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, d))
+        self.pose_proj = nn.Linear(7, d)
+        self.action_proj = nn.Linear(7, d)
+        self.state_pos = nn.Parameter(torch.randn(3, d) * 0.02)  # (3, D)
+        self.encoder = _encoder(d, c.n_heads, c.dim_feedforward, c.dropout, c.n_layers)
+        self.head = nn.Linear(d, 6)
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    def forward_normalized(self, images: torch.Tensor, ee_pose: torch.Tensor,
+                           base_action: torch.Tensor) -> torch.Tensor:
+        """Raw inputs ``(B, K, ...), (B, 7), (B, 7)`` -> normalised residual ``(B, 6)``."""
+        nz = self.normalizer
+        b = ee_pose.shape[0]
+        state = torch.stack([self.pose_proj(nz.normalize("ee_pose", ee_pose)),
+                             self.action_proj(nz.normalize("action", base_action))], dim=1)  # (B, 2, D)
+        state = torch.cat([self.cls_token.expand(b, -1, -1), state], dim=1) + self.state_pos[None]  # (B, 3, D)
+        img_tokens, img_pos = self.images(images)  # (B, Si, D), (Si, D)
+        out = self.encoder(torch.cat([state, img_tokens + img_pos[None]], dim=1))  # (B, 3+Si, D)
+        return self.head(out[:, 0])  # (B, 6)
+
+    def predict(self, images: torch.Tensor, ee_pose: torch.Tensor, base_action: torch.Tensor) -> torch.Tensor:
+        """Unbounded residual ``[dp m, dr rad]`` ``(B, 6)``."""
+        return self.normalizer.unnormalize_residual(self.forward_normalized(images, ee_pose, base_action))
+
+    def compute_loss(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """L1 between normalised predicted and labelled residuals."""
+        pred = self.forward_normalized(batch["images"], batch["ee_pose"], batch["base_action"])  # (B, 6)
+        target = self.normalizer.normalize_residual(batch["residual"])  # (B, 6)
+        l1 = (pred - target).abs().mean()
+        return {"loss": l1, "residual_l1": l1}
+
+
+def clip_residual(residual: np.ndarray, max_dp_m: float, max_dr_rad: float) -> tuple[np.ndarray, bool]:
+    """Scale ``dp`` and ``dr`` of ``residual (6,)`` down to the norms ``max_dp_m`` / ``max_dr_rad``.
+
+    Returns the bounded copy and whether anything was clipped (the direction is kept).
+    """
+    out = np.array(residual, dtype=np.float64, copy=True)
+    clipped = False
+    for sl, bound in ((slice(0, 3), max_dp_m), (slice(3, 6), max_dr_rad)):
+        norm = float(np.linalg.norm(out[sl]))
+        if norm > bound:
+            out[sl] *= bound / norm
+            clipped = True
+    return out, clipped
+
+
+def compose_residual(base_action: np.ndarray, residual: np.ndarray) -> np.ndarray:
+    """``A_exec = [p_base + dp, exp(dr) * q_base]`` (world frame) for ``(..., 7)`` and ``(..., 6)``.
+
+    Uses ``terdagger.editing.apply_residual`` when that module provides it, so that the editing code
+    (which makes the labels) and the policy (which applies them) share one definition.
+    """
+    try:
+        from terdagger.editing import apply_residual  # type: ignore[attr-defined]
+    except ImportError:
+        apply_residual = None
+    if apply_residual is not None:
+        return np.asarray(apply_residual(base_action, residual), dtype=np.float64)
+    base = np.asarray(base_action, dtype=np.float64)
+    r = np.asarray(residual, dtype=np.float64)
+    q = geometry.quat_mul(geometry.quat_exp(r[..., 3:]), base[..., 3:])
+    return np.concatenate([base[..., :3] + r[..., :3], q], axis=-1)
