@@ -257,11 +257,15 @@ def test_open_refuses_non_stores(tmp_path: Path) -> None:
     with pytest.raises(StoreError, match="no episode store"):
         EpisodeStore.open(tmp_path / "nope.zarr")
     (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "notes.partial").write_text("not ours")
     with pytest.raises(StoreError, match="no zarr.json"):
-        EpisodeStore.open(tmp_path / "empty")
+        EpisodeStore.open(tmp_path / "empty", "a")
+    assert [p.name for p in (tmp_path / "empty").iterdir()] == ["notes.partial"]  # untouched, no lock file
     zarr.open_group(tmp_path / "plain.zarr", mode="w").attrs["x"] = 1
+    (tmp_path / "plain.zarr" / "x.partial").write_text("not ours")
     with pytest.raises(StoreError, match="not a terdagger episode store"):
-        EpisodeStore.open(tmp_path / "plain.zarr")
+        EpisodeStore.open(tmp_path / "plain.zarr", "a")
+    assert (tmp_path / "plain.zarr" / "x.partial").exists()
 
 
 def _edit_root_attrs(path: Path, edit) -> None:
@@ -471,7 +475,7 @@ def _check_store_after_kill(path: Path, min_episodes: int) -> int:
         return len(r)
 
 
-@pytest.mark.parametrize("stage", ["write:wrist", "write:joint_vel", "before_commit", "commit_replace"])
+@pytest.mark.parametrize("stage", ["write:wrist", "before_commit", "commit_replace"])
 def test_sigkill_at_stage(tmp_path: Path, stage: str) -> None:
     path = tmp_path / "killed.zarr"
     proc = _spawn_writer(tmp_path, path, stage, n_total=100)

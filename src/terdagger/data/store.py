@@ -276,6 +276,7 @@ class EpisodeStore:
         path = Path(path)
         if not path.is_dir():
             raise StoreError(f"no episode store at {path}")
+        _check_is_zarr_v3(path)  # before the lock file is made or temporaries are removed in there
         lock = None
         if mode == "a":
             try:
@@ -286,10 +287,9 @@ class EpisodeStore:
                 raise StoreError(f"{path} is not writable: {exc}") from exc
         store = cls(path, mode, lock)
         try:
-            if mode == "a":
-                remove_temporaries(path)
             store._load()
             if mode == "a":
+                remove_temporaries(path)
                 store._truncate_uncommitted()
             if verify:
                 store.verify(images=False)
@@ -301,9 +301,7 @@ class EpisodeStore:
     def _load(self) -> None:
         """Read attributes, the commit record and the array handles; check they fit together."""
         path = self._path
-        if not (path / "zarr.json").is_file():
-            hint = " (found .zgroup: a zarr v2 store)" if (path / ".zgroup").exists() else ""
-            raise StoreError(f"{path} is not a terdagger episode store: no zarr.json{hint}")
+        _check_is_zarr_v3(path)
         try:
             root = self._open_root()
             info = root.attrs.asdict().get(ROOT_ATTR)
@@ -625,6 +623,12 @@ class EpisodeStore:
         if unknown:
             raise KeyError(f"unknown keys {unknown}; the store's keys are {list(self._specs)}")
         return names
+
+
+def _check_is_zarr_v3(path: Path) -> None:
+    if not (path / "zarr.json").is_file():
+        hint = " (found .zgroup: a zarr v2 store)" if (path / ".zgroup").exists() else ""
+        raise StoreError(f"{path} is not a terdagger episode store: no zarr.json{hint}")
 
 
 def _commit_record(ends: Sequence[int], metas: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
