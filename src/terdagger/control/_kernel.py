@@ -238,3 +238,12 @@ def impedance_step(q, dq, pose, J, bias, target, ref, ref_vel, K, D, params, tau
         tau_prev[i] = t
     null_state[1] = 1.0
     return STATUS_OK
+
+
+@njit(cache=True)
+def within_open_range(q, lo, hi):
+    """True when every ``lo[i] < q[i] < hi[i]`` (no joint limit constraint can be active)."""
+    for i in range(q.shape[0]):
+        if not (lo[i] < q[i] < hi[i]):
+            return False
+    return True

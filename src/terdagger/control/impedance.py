@@ -151,6 +151,10 @@ class CartesianImpedanceController:
         self._buf[_k.SLICES["K"]] = gains.stiffness
         self._buf[_k.SLICES["D"]] = gains.damping
 
+    def set_limits(self, limits: SafetyLimits) -> None:
+        self.limits = limits
+        self._refresh_params()
+
     def set_target(self, pose) -> TargetReport:
         """Validate and clip a target pose ``(7,)``; raises ``ValueError`` for NaN or non-unit quaternions.
 

@@ -24,7 +24,7 @@ from terdagger.geometry import quat_conj, quat_exp, quat_mul, quat_rotate, quat_
 from terdagger.sim.render import CameraRenderer
 from terdagger.sim.robot import SimRobot, solve_ik
 from terdagger.sim.scene import build_model
-from terdagger.sim.sensors import JointTorqueSensor, add_image_noise
+from terdagger.sim.sensors import ImageNoise, JointTorqueSensor
 from terdagger.sim.tasks import Realism, TaskSpec, get_task
 
 POLICY_DT_S = 0.02  # 50 Hz
@@ -107,6 +107,7 @@ class InsertionEnv(gym.Env):
         self._steps = 0
         self._jam_count = 0
         self._noise_rng = np.random.default_rng(0)
+        self._image_noise = ImageNoise(self._noise_rng, 0.0, (*self.image_hw, 3))
         self.socket_pose = np.zeros(7)
 
     # --- episode set-up -----------------------------------------------------------------------------------
@@ -143,6 +144,7 @@ class InsertionEnv(gym.Env):
         if R.texture:
             m.mat_rgba[:, :3] = np.clip(nom["mat_rgba"][:, :3] + rng.uniform(-0.15, 0.15, (m.nmat, 3)), 0, 1)
         self._noise_rng = np.random.default_rng(rng.integers(2**63))
+        self._image_noise = ImageNoise(self._noise_rng, R.image_noise_std, (*self.image_hw, 3))
         self.robot.sensor = JointTorqueSensor(
             self._noise_rng, R.torque_noise_std_nm, R.torque_bias_drift_nm, R.torque_bias_max_nm
         ) if (R.torque_noise_std_nm or R.torque_bias_drift_nm) else None
@@ -153,6 +155,7 @@ class InsertionEnv(gym.Env):
         self.robot.data.mocap_pos[self._socket_mocap] = self.socket_pose[:3]
         self.robot.data.mocap_quat[self._socket_mocap] = q_sock
         mujoco.mj_forward(self.model, self.robot.data)
+        self._target_pose = self.target_tcp_pose()  # rigid plug: constant over the episode
         self._steps = 0
         self._jam_count = 0
         self._max_pen = 0.0
@@ -194,7 +197,7 @@ class InsertionEnv(gym.Env):
         obs = {}
         for cam in self.cameras:
             img = self.renderer.render(self.robot.data, cam)
-            obs[cam] = add_image_noise(img, self._noise_rng, self.realism.image_noise_std)
+            obs[cam] = self._image_noise(img)
         obs.update(ee_pose=s.ee_pose, ee_wrench=s.ee_wrench, joint_pos=s.q, joint_vel=s.dq, joint_torque=s.tau_j_nm)
         return obs
 
@@ -259,7 +262,7 @@ class InsertionEnv(gym.Env):
             "lateral_error_m": lateral,
             "contact_wrench": self.contact_wrench(),
             "socket_pose": self.socket_pose.copy(),
-            "target_pose": self.target_tcp_pose(),
+            "target_pose": self._target_pose.copy(),
             "plug_tip_pose": self.plug_tip_pose(),
             "target_clipped": clipped,
             "max_penetration_m": self._max_pen if hasattr(self, "_max_pen") else 0.0,

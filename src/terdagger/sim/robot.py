@@ -12,7 +12,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from terdagger.control._kernel import pose_from_site
+from terdagger.control._kernel import pose_from_site, within_open_range
 from terdagger.control import CartesianImpedanceController, ImpedanceGains, SafetyLimits, TargetReport, WrenchEstimator
 from terdagger.geometry import validate_pose
 from terdagger.robots.base import Robot, RobotState
@@ -50,6 +50,8 @@ class SimRobot(Robot):
         self._quat = np.zeros(4)
         self._pose = np.zeros(7)
         self._zeros = np.zeros(N_ARM)
+        self._q_lo, self._q_hi = model.jnt_range[:N_ARM, 0].copy(), model.jnt_range[:N_ARM, 1].copy()
+        self._has_dof_friction = bool(np.any(model.dof_frictionloss > 0))
         self._bind_views()
 
     def _bind_views(self) -> None:
@@ -82,14 +84,19 @@ class SimRobot(Robot):
         return pose
 
     def contact_joint_torques(self) -> np.ndarray:
-        """Joint torques produced by contacts only (the truth a joint-torque sensor would see as tau_ext)."""
+        """Joint torques produced by contacts only (the truth a joint-torque sensor would see as tau_ext).
+
+        The model's only non-contact constraints are joint limits and, with joint friction on, dof friction.
+        Neither active (the common case) -> ``qfrc_constraint`` is contact-only (NOTES.md: to 1e-14) and is
+        returned as is (a view); otherwise the contact rows of the constraint Jacobian are summed.
+        """
         d = self.data
+        if not self._has_dof_friction and within_open_range(self._qpos, self._q_lo, self._q_hi):
+            return self._qfrc_constraint
         nefc = d.nefc
         if nefc == 0:
             return self._zeros
         types = d.efc_type[:nefc]
-        if types.min() >= _FIRST_CONTACT_TYPE:  # only contact rows: qfrc_constraint is contact-only
-            return self._qfrc_constraint
         rows = types >= _FIRST_CONTACT_TYPE
         J = d.efc_J[: nefc * self.model.nv].reshape(nefc, self.model.nv)
         return (J[rows].T @ d.efc_force[:nefc][rows])[:N_ARM]

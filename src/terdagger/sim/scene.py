@@ -34,7 +34,7 @@ ARM_JOINTS = tuple(f"fr3_joint{i}" for i in range(1, 8))
 # FR3 joint torque limits [Nm] (the model's actuatorfrcrange)
 FR3_TAU_MAX_NM = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
 
-FRONT_CAM_POS_M = np.array([0.95, 0.0, 0.28])  # about 0.5 m from the socket, in front of the robot
+FRONT_CAM_POS_M = np.array([0.88, -0.28, 0.14])  # about 0.5 m from the socket, in front of the robot, to one side
 FRONT_CAM_FOVY_DEG = 40.0
 WRIST_CAM_POS_HAND_M = np.array([0.065, 0.0, 0.01])  # beside the plug, in the hand frame
 WRIST_CAM_FOVY_DEG = 58.0
@@ -253,7 +253,7 @@ def build_model(task: TaskSpec, joint_friction: bool = False) -> mujoco.MjModel:
     # cameras
     sock_top = np.array([task.socket_x_m, 0.0, task.socket_height_m])
     world.add_camera(
-        name="front", pos=FRONT_CAM_POS_M, quat=look_at_quat(FRONT_CAM_POS_M, sock_top + [0, 0, 0.03], [0, 0, 1]),
+        name="front", pos=FRONT_CAM_POS_M, quat=look_at_quat(FRONT_CAM_POS_M, sock_top + [0, 0, 0.02], [0, 0, 1]),
         fovy=FRONT_CAM_FOVY_DEG,
     )
     tip = np.array([0.0, 0.0, plug_tip_z_hand(task)])

@@ -95,7 +95,7 @@ class TaskSpec:
     start_height_m: float = 0.30  # initial plug-tip height above the socket top
     approach_height_m: float = 0.08  # the experts' approach pose above the target
     max_steps: int = 500  # 10 s at 50 Hz
-    jam_force_n: float = 35.0  # |F| of the filtered estimate above this for jam_hold_steps -> "jam" termination
+    jam_force_n: float = 20.0  # |F| of the filtered estimate above this for jam_hold_steps -> "jam" termination
     jam_hold_steps: int = 5
     realism: Realism = field(default_factory=Realism)
 

@@ -1,0 +1,110 @@
+"""The ``terdagger`` command. Thin: every subcommand calls into the packages.
+
+    terdagger demo      scripted insertion per task (video of both cameras) and the expert's success rate
+    terdagger tasks     list the registered tasks and their geometry
+    terdagger collect   record scripted demonstrations into an episode store
+    terdagger train     train a policy (act, filic, base, residual)
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _image_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"image size must look like 120x160 (HxW), got {text!r}") from None
+    if h <= 0 or w <= 0 or h > 480 or w > 640:
+        raise argparse.ArgumentTypeError(f"image size must be within 480x640, got {text!r}")
+    return h, w
+
+
+def _task_list(values: list[str]) -> list[str]:
+    from terdagger.sim.tasks import get_task
+
+    for v in values:
+        get_task(v)  # raises with the valid names
+    return values
+
+
+def _cmd_demo(args) -> int:
+    from terdagger.demo import run_demo
+
+    summary = run_demo(_task_list(args.tasks), args.out, args.image_size, args.quality, args.success_seeds,
+                       args.workers, args.seed)
+    ok = all(e["success"] for e in summary["episodes"].values())
+    return 0 if ok else 1
+
+
+def _cmd_tasks(args) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from terdagger.sim.tasks import get_task, task_names
+
+    table = Table(title="registered tasks")
+    for col in ("name", "holes", "clearance [mm]", "chamfer [mm]", "capture [mm]", "depth [mm]", "success at [mm]"):
+        table.add_column(col)
+    for name in task_names():
+        t = get_task(name)
+        holes = ", ".join(f"{h.shape} {1e3 * h.size_m[0]:.1f}x{1e3 * h.size_m[1]:.1f}" for h in t.holes)
+        table.add_row(name, holes, f"{1e3 * t.clearance_m:.2f}", f"{1e3 * t.chamfer_m:.2f}",
+                      f"{1e3 * t.capture_range_m:.2f}", f"{1e3 * t.hole_depth_m:.1f}", f"{1e3 * t.success_depth_m:.1f}")
+    Console().print(table)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="terdagger",
+        description="TER-DAgger: force-aware residual DAgger for precision insertion on a Franka FR3 (MuJoCo or real).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__,
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    d = sub.add_parser("demo", help="scripted insertion per task with video, and the expert's success rate",
+                       description="Run one scripted insertion per task with both cameras, print success and "
+                                   "insertion depth, write an mp4 per task (front | wrist), then measure the "
+                                   "scripted expert's success rate over many seeds and plot it.")
+    d.add_argument("--tasks", nargs="+", default=["usb", "two_pin", "three_pin"], help="tasks to run (default: all)")
+    d.add_argument("--out", type=Path, default=Path("videos/demo"), help="output folder (videos, figure, summary.json)")
+    d.add_argument("--image-size", type=_image_size, default=(120, 160), help="camera image HxW (paper: 480x640)")
+    d.add_argument("--quality", choices=["fast", "full"], default="fast", help="fast: collision meshes, no shadows")
+    d.add_argument("--success-seeds", type=int, default=50, help="seeds per task for the success rate (0: skip)")
+    d.add_argument("--workers", type=int, default=2, help="worker processes for the success rate")
+    d.add_argument("--seed", type=int, default=0, help="seed of the recorded episode")
+    d.set_defaults(func=_cmd_demo)
+
+    t = sub.add_parser("tasks", help="list the registered tasks")
+    t.set_defaults(func=_cmd_tasks)
+
+    for module, fn in (("terdagger.data.collect_cli", "add_collect_parser"), ("terdagger.training.cli", "add_train_parser")):
+        try:
+            mod = __import__(module, fromlist=[fn])
+        except ModuleNotFoundError as exc:
+            if exc.name and exc.name.startswith("terdagger"):
+                continue
+            raise
+        getattr(mod, fn)(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except ValueError as exc:
+        parser.exit(2, f"terdagger {args.command}: error: {exc}\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

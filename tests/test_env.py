@@ -1,0 +1,99 @@
+"""One smoke test over every registered task, plus the environment's bad-input contract."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import terdagger.sim  # noqa: F401  (registers the gymnasium ids)
+from terdagger.sim import InsertionEnv, get_task, task_names
+
+KEYS = ("front", "wrist", "ee_pose", "ee_wrench", "joint_pos", "joint_vel", "joint_torque")
+
+
+@pytest.mark.parametrize("task", task_names())
+def test_smoke_every_task(task):
+    env = gym.make(f"terdagger/Insertion-{task}-v0")
+    obs, info = env.reset(seed=0)
+    assert set(obs) == set(KEYS)
+    assert env.observation_space.contains(obs)
+    assert obs["front"].shape == (120, 160, 3) and obs["front"].dtype == np.uint8
+    assert obs["wrist"].std() > 5 and obs["front"].std() > 5  # the cameras see a scene, not a blank image
+    for key in ("ee_pose", "ee_wrench", "joint_pos", "joint_vel", "joint_torque"):
+        assert np.all(np.isfinite(obs[key]))
+    spec = get_task(task)
+    np.testing.assert_allclose(obs["ee_pose"][2], spec.socket_height_m + spec.start_height_m, atol=1e-4)
+    assert spec.socket_y_range_m[0] <= info["socket_pose"][1] <= spec.socket_y_range_m[1]
+    assert set(info) >= {"success", "termination", "insertion_depth_m", "lateral_error_m", "contact_wrench",
+                         "socket_pose", "target_pose"}
+    action = info["target_pose"].copy()
+    action[2] += 0.1
+    before = action.copy()
+    obs, reward, term, trunc, info = env.step(action)
+    np.testing.assert_array_equal(action, before)  # the action is not mutated
+    assert env.observation_space.contains(obs)
+    assert not term and not trunc and info["termination"] is None
+    env.close()
+
+
+def test_unknown_task_lists_valid_ones():
+    with pytest.raises(ValueError, match="two_pin"):
+        InsertionEnv("hdmi")
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = InsertionEnv("usb", cameras=())
+    yield e
+    e.close()
+
+
+@pytest.mark.parametrize("bad", [[0.5, 0, 0.3, np.nan, 1, 0, 0], [0.5, 0, 0.3, 0.2, 0.2, 0, 0], [0.5, 0, 0.3]])
+def test_bad_action_is_rejected(env, bad):
+    env.reset(seed=0)
+    with pytest.raises(ValueError):
+        env.step(np.array(bad))
+
+
+def test_negated_quaternion_is_the_same_action(env):
+    finals = []
+    for sign in (1, -1):
+        obs, info = env.reset(seed=4)
+        a = info["target_pose"].copy()
+        a[2] += 0.1
+        a[3:] *= sign
+        for _ in range(10):
+            obs, *_ = env.step(a)
+        finals.append(obs["ee_pose"])
+    np.testing.assert_allclose(finals[0], finals[1], atol=1e-9)
+
+
+def test_target_outside_workspace_is_clipped_and_reported(env):
+    obs, info = env.reset(seed=0)
+    a = obs["ee_pose"].copy()
+    a[2] = -0.5  # through the table
+    obs, _, _, _, info = env.step(a)
+    assert info["target_clipped"]
+    assert np.all(env.robot.controller.target[:3] >= env.robot.controller.limits.workspace_lo_m - 1e-12)
+    a[2] = 0.3
+    _, _, _, _, info = env.step(a)
+    assert not info["target_clipped"]
+
+
+def test_timeout_is_truncation():
+    e = InsertionEnv("usb", cameras=(), max_steps=3)
+    obs, _ = e.reset(seed=0)
+    for i in range(3):
+        obs, _, term, trunc, info = e.step(obs["ee_pose"])
+    assert trunc and not term and info["termination"] == "timeout"
+
+
+def test_reset_rejects_unknown_options(env):
+    with pytest.raises(ValueError, match="socket_y_m"):
+        env.reset(seed=0, options={"socket_x": 0.1})
+
+
+def test_paper_image_size_selectable():
+    e = InsertionEnv("usb", image_hw=(480, 640), cameras=("front",))
+    obs, _ = e.reset(seed=0)
+    assert obs["front"].shape == (480, 640, 3)
+    e.close()

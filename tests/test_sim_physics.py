@@ -1,0 +1,177 @@
+"""Physics of the simulated cell against ground truth the simulator gives."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from terdagger.control import ImpedanceGains
+from terdagger.experts import ScriptedExpert, run_scripted_episode
+from terdagger.sim import InsertionEnv, Realism, get_task, task_names
+
+CLEAN = Realism.clean()
+
+
+@pytest.fixture(scope="module")
+def usb_env():
+    env = InsertionEnv("usb", cameras=(), realism=CLEAN)
+    yield env
+    env.close()
+
+
+def _apply_force_at_tcp(env, force_n):
+    """xfrc_applied acts at the plug body's COM: add the moment that makes it a pure force at the TCP."""
+    d, m = env.robot.data, env.model
+    b = m.body("plug").id
+    d.xfrc_applied[b, :3] = force_n
+    d.xfrc_applied[b, 3:] = np.cross(d.site_xpos[env.robot.tcp_site] - d.xipos[b], force_n)
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_static_stiffness_displacement_is_f_over_k(usb_env, axis):
+    env = usb_env
+    K = 1000.0
+    env.gains = ImpedanceGains.isotropic(K, 100.0)
+    obs, _ = env.reset(seed=0)
+    start = obs["ee_pose"].copy()
+    force = np.zeros(3)
+    force[axis] = 8.0
+    _apply_force_at_tcp(env, force)
+    for _ in range(100):  # 2 s
+        env.robot.run(0.02)
+    disp = env.robot.tcp_pose()[:3] - start[:3]
+    env.robot.data.xfrc_applied[:] = 0
+    env.gains = ImpedanceGains.isotropic()
+    expected = 8.0 / K
+    assert abs(disp[axis] - expected) < 0.1 * expected, disp
+    others = np.delete(disp, axis)
+    assert np.all(np.abs(others) < 0.1 * expected)
+
+
+def test_zero_stiffness_lets_a_small_push_move_the_arm(usb_env):
+    env = usb_env
+    moved = {}
+    for mode, gains in [("stiff", ImpedanceGains.isotropic()), ("compliant", ImpedanceGains.compliant())]:
+        env.gains = gains
+        obs, _ = env.reset(seed=0)
+        env.robot.set_gains(gains)
+        _apply_force_at_tcp(env, np.array([0.0, 2.0, 0.0]))
+        env.robot.run(0.5)
+        env.robot.data.xfrc_applied[:] = 0
+        moved[mode] = env.robot.tcp_pose()[1] - obs["ee_pose"][1]
+    env.gains = ImpedanceGains.isotropic()
+    assert moved["stiff"] < 0.0015  # 2 N / 2000 N/m = 1 mm
+    assert moved["compliant"] > 0.01  # a 2 N push moves the floating arm by centimetres
+
+
+def _settle(env, target, seconds):
+    env.robot.set_target(target)
+    env.robot.run(seconds)
+
+
+def test_wrench_estimate_matches_contact_truth_on_the_table(usb_env):
+    env = usb_env
+    obs, info = env.reset(seed=0, options={"socket_y_m": 0.05})
+    limits = env.robot.controller.limits
+    # the cell's workspace keeps the plug above the hole floors: open it down to the table for this test
+    env.robot.controller.set_limits(dataclasses.replace(limits, workspace_lo_m=np.array([0.2, -0.4, -0.05])))
+    # press on the bare table, 13 cm to the side of the socket
+    above = obs["ee_pose"].copy()
+    above[:3] = [0.5, -0.08, 0.01]
+    _settle(env, above, 2.0)
+    press = above.copy()
+    press[2] = -0.005  # 5 mm below the table top: ~10 N at K = 2000
+    _settle(env, press, 1.5)
+    truth = env.contact_wrench()
+    est = env.robot.read_state().ee_wrench
+    env.robot.controller.set_limits(limits)
+    assert truth[2] > 5.0  # the table pushes up on the plug
+    np.testing.assert_allclose(est[:3], truth[:3], atol=0.5)
+    np.testing.assert_allclose(est[3:], truth[3:], atol=0.05)
+
+
+def test_wrench_estimate_matches_contact_truth_in_the_socket(usb_env):
+    env = usb_env
+    run_scripted_episode(env, seed=1)  # ends inserted (success terminates the episode; physics goes on)
+    inserted = env.target_tcp_pose(0.008)
+    inserted[0] += 0.002  # push sideways against the wall
+    _settle(env, inserted, 1.0)
+    truth = env.contact_wrench()
+    est = env.robot.read_state().ee_wrench
+    assert np.linalg.norm(truth[:3]) > 2.0
+    np.testing.assert_allclose(est[:3], truth[:3], atol=0.5)
+    np.testing.assert_allclose(est[3:], truth[3:], atol=0.05)
+
+
+@pytest.mark.parametrize("task", task_names())
+def test_penetration_stays_well_below_the_clearance(task):
+    env = InsertionEnv(task, cameras=(), realism=CLEAN)
+    out = run_scripted_episode(env, seed=3)
+    assert out["success"]
+    assert out["max_penetration_m"] < 0.25 * get_task(task).clearance_m  # < 25 um for a 100 um clearance
+
+
+def test_capture_range_inside_succeeds_and_beyond_jams(usb_env):
+    env = usb_env
+    task = env.task
+    inside = run_scripted_episode(env, seed=2, approach_offset_m=(0.0, 0.7 * task.capture_range_m))
+    aligned_fz = abs(inside["final_wrench"][2])
+    assert inside["success"], inside["termination"]
+    for offset in [(task.capture_range_m + 0.5e-3, 0.0), (0.0, task.capture_range_m + 0.5e-3)]:
+        out = run_scripted_episode(env, seed=2, approach_offset_m=offset)
+        assert not out["success"], offset
+        assert out["termination"] == "jam", out["termination"]
+        assert out["insertion_depth_m"] < 0.002  # stuck on the rim / chamfer
+        assert abs(out["final_wrench"][2]) > 3 * max(aligned_fz, 3.0)
+
+
+def test_same_seed_same_episode():
+    runs = []
+    for _ in range(2):
+        env = InsertionEnv("two_pin")  # default realism: noisy sensors, seeded
+        obs, info = env.reset(seed=123)
+        frames = [obs["front"], obs["wrist"]]
+        wrenches = []
+        target = info["target_pose"].copy()
+        target[2] += 0.05
+        for _ in range(10):
+            obs, *_ = env.step(target)
+            wrenches.append(obs["ee_wrench"])
+        frames += [obs["front"], obs["wrist"]]
+        runs.append((info["socket_pose"], np.array(wrenches), frames, obs["ee_pose"]))
+        env.close()
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+    for a, b in zip(runs[0][2], runs[1][2]):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(runs[0][3], runs[1][3])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", task_names())
+def test_scripted_expert_success_rate(task):
+    env = InsertionEnv(task, cameras=())
+    successes = [run_scripted_episode(env, seed)["success"] for seed in range(50)]
+    assert np.mean(successes) >= 0.98, successes
+
+
+@pytest.mark.slow
+def test_200_random_episodes_are_stable():
+    rng = np.random.default_rng(0)
+    for i in range(200):
+        task = task_names()[i % 3]
+        realism = Realism.hard() if i % 2 else Realism()
+        env = InsertionEnv(task, cameras=(), realism=realism, max_steps=40)
+        obs, info = env.reset(seed=i)
+        target = info["target_pose"].copy()
+        target[2] += 0.02
+        done = False
+        while not done:
+            target = target.copy()
+            target[:3] += rng.normal(0, 0.004, 3)
+            obs, _, term, trunc, info = env.step(target)
+            done = term or trunc
+            for k in ("ee_pose", "ee_wrench", "joint_pos", "joint_vel", "joint_torque"):
+                assert np.all(np.isfinite(obs[k])), (i, k)
+            assert info["termination"] != "fault", i
+            assert np.all(np.abs(obs["joint_vel"]) < 5.0), i
