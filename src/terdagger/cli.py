@@ -40,6 +40,16 @@ def _cmd_demo(args) -> int:
     return 0 if ok else 1
 
 
+def _cmd_collect(args) -> int:
+    from terdagger.collect import collect
+
+    _task_list([args.task])
+    if args.episodes <= 0:
+        raise ValueError("--episodes must be positive")
+    collect(args.task, args.episodes, args.out, args.kind, args.image_size, args.quality, args.seed)
+    return 0
+
+
 def _cmd_tasks(args) -> int:
     from rich.console import Console
     from rich.table import Table
@@ -80,10 +90,24 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0, help="seed of the recorded episode")
     d.set_defaults(func=_cmd_demo)
 
+    c = sub.add_parser("collect", help="record scripted demonstrations into an episode store (resumable)",
+                       description="Record scripted demonstrations (kind 'base': the paper's rule-based demos; "
+                                   "'corrective': a failed attempt and the expert's correction) into a zarr "
+                                   "episode store. Re-running continues where it stopped; Ctrl-C loses at most "
+                                   "the episode in progress.")
+    c.add_argument("--task", required=True, help="task name (see `terdagger tasks`)")
+    c.add_argument("--episodes", type=int, default=100, help="successful demonstrations wanted in the store")
+    c.add_argument("--out", type=Path, required=True, help="store path, e.g. data/usb_base.zarr")
+    c.add_argument("--kind", choices=["base", "corrective"], default="base")
+    c.add_argument("--image-size", type=_image_size, default=(120, 160), help="camera image HxW (paper: 480x640)")
+    c.add_argument("--quality", choices=["fast", "full"], default="fast")
+    c.add_argument("--seed", type=int, default=0, help="seed of the first episode (episode seeds follow)")
+    c.set_defaults(func=_cmd_collect)
+
     t = sub.add_parser("tasks", help="list the registered tasks")
     t.set_defaults(func=_cmd_tasks)
 
-    for module, fn in (("terdagger.data.collect_cli", "add_collect_parser"), ("terdagger.training.cli", "add_train_parser")):
+    for module, fn in (("terdagger.training.cli", "add_train_parser"),):
         try:
             mod = __import__(module, fromlist=[fn])
         except ModuleNotFoundError as exc:
@@ -95,6 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from terdagger.data.schema import StoreError
+
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -102,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except ValueError as exc:
+    except (ValueError, StoreError) as exc:
         parser.exit(2, f"terdagger {args.command}: error: {exc}\n")
 
 
