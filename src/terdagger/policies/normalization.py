@@ -29,14 +29,18 @@ def align_quaternions(poses: np.ndarray, ref: np.ndarray) -> np.ndarray:
 
 
 def fit_quat_ref(quats: np.ndarray) -> np.ndarray:
-    """Reference hemisphere: the normalised mean of ``quats (N, 4)`` aligned to the first one."""
+    """Reference hemisphere: the normalised mean of ``quats (N, 4)`` aligned to the first one.
+
+    Its sign is fixed (largest component positive), so flipping the sign of any input changes nothing.
+    """
     quats = np.asarray(quats, dtype=np.float64).reshape(-1, 4)
     if len(quats) == 0:
         return np.array([1.0, 0.0, 0.0, 0.0])
     aligned = np.where((quats @ quats[0] < 0.0)[:, None], -quats, quats)
     mean = aligned.mean(axis=0)
     norm = np.linalg.norm(mean)
-    return mean / norm if norm > 1e-6 else quats[0] / np.linalg.norm(quats[0])
+    ref = mean / norm if norm > 1e-6 else quats[0] / np.linalg.norm(quats[0])
+    return ref if ref[np.argmax(np.abs(ref))] > 0 else -ref  # sign fixed: largest component positive
 
 
 def fit_stats(arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -83,6 +83,8 @@ def compose_residual(base_action: np.ndarray, residual: np.ndarray) -> np.ndarra
     Uses ``terdagger.editing.apply_residual`` when that module provides it, so that the editing code
     (which makes the labels) and the policy (which applies them) share one definition.
     """
+    if not np.any(residual):  # exactly the base action (no float round-off from re-normalising q)
+        return np.array(base_action, dtype=np.float64, copy=True)
     try:
         from terdagger.editing import apply_residual  # type: ignore[attr-defined]
     except ImportError:

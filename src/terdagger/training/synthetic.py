@@ -39,7 +39,7 @@ def synthetic_episode(rng: np.random.Generator, n_steps: int, image_hw: tuple[in
     depth = np.clip(SOCKET_Z - pos[:, 2], 0.0, None)
     wrench = np.zeros((n_steps, 6))
     wrench[:, 2] = CONTACT_K * depth + rng.normal(0.0, 0.2, n_steps)
-    wrench[:, 3:] = rng.normal(0.0, 0.01, (n_steps, 3))
+    wrench[:, 3:] = rng.normal(0.0, 0.002, (n_steps, 3))  # below the statistics' std floor
     front = np.full((n_steps, h, w, 3), 40, np.uint8)
     wrist = np.full((n_steps, h, w, 3), 60, np.uint8)
     half = max(1, min(h, w) // 20)
