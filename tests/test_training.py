@@ -1,0 +1,202 @@
+"""Training: datasets over the episode store, the loop (checkpoints, resume, init), profiles, CLI."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from terdagger.data import EpisodeStore
+from terdagger.policies import CheckpointMismatchError, PolicyConfigError, load_policy, resolve_device
+from terdagger.training import (
+    ChunkDataset,
+    DatasetError,
+    ResidualDataset,
+    RunDirError,
+    make_train_config,
+    policy_config,
+    split_episodes,
+    train,
+    train_defaults,
+)
+from terdagger.training.cli import add_train_parser, config_from_args
+from terdagger.training.datasets import all_episodes
+from terdagger.training.synthetic import write_synthetic_store
+
+HW = (24, 32)
+T = 20
+TINY = {"image_hw": "24,32", "backbone": "small_cnn", "cnn_channels": "8,16", "d_model": "32", "n_heads": "2",
+        "dim_feedforward": "64", "dropout": "0"}
+TINY_CHUNK = {**TINY, "chunk_size": "6", "n_encoder_layers": "1", "n_decoder_layers": "1",
+              "n_vae_encoder_layers": "1", "latent_dim": "8"}
+
+
+@pytest.fixture(autouse=True)
+def _threads():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # see test_policies.py
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    return {"chunk": str(write_synthetic_store(root / "chunk.zarr", 5, T, HW, seed=3)),
+            "chunk2": str(write_synthetic_store(root / "chunk2.zarr", 2, 12, (48, 64), seed=4)),
+            "residual": str(write_synthetic_store(root / "res.zarr", 3, T, HW, seed=5, residual=True))}
+
+
+def tiny_train_config(policy_type, data_paths, out, **kw):
+    ov = TINY_CHUNK if policy_type != "residual" else {**TINY, "n_layers": "1"}
+    kw.setdefault("epochs", 3)
+    return make_train_config("cpu", policy_type, data_paths, str(out), overrides=ov, progress=False, **kw)
+
+
+def test_chunk_samples_align_actions_and_wrenches_with_padding(data):
+    store = EpisodeStore.open(data["chunk"])
+    ds = ChunkDataset([store], all_episodes([store]), ("front", "wrist"), HW, chunk_size=6)
+    ep = store.get_episode(1)
+    s = T - 4  # the chunk runs past the end of the episode
+    item = ds[(1, s)]
+    np.testing.assert_allclose(item["ee_pose"].numpy(), ep["ee_pose"][s], atol=1e-6)
+    np.testing.assert_allclose(item["action"][:4].numpy(), ep["action"][s:s + 4], atol=1e-6)
+    np.testing.assert_allclose(item["action"][4:].numpy(), np.repeat(ep["action"][-1:], 2, 0), atol=1e-6)
+    assert item["action_pad"].tolist() == [False] * 4 + [True] * 2
+    np.testing.assert_allclose(item["wrench_chunk"][:3].numpy(), ep["ee_wrench"][s + 1:s + 4], atol=1e-5)
+    assert item["wrench_pad"].tolist() == [False] * 3 + [True] * 3
+    assert item["images"].shape == (2, *HW, 3) and item["images"].dtype == torch.uint8
+    np.testing.assert_array_equal(item["images"][0].numpy(), ep["front"][s])
+
+
+def test_plans_and_split_are_seeded(data):
+    store = EpisodeStore.open(data["chunk"])
+    eps = all_episodes([store])
+    tr, va = split_episodes(eps, 0.2, seed=0)
+    assert len(va) == 1 and sorted(tr + va) == eps and split_episodes(eps, 0.2, seed=0) == (tr, va)
+    ds = ChunkDataset([store], eps, ("front", "wrist"), HW, chunk_size=6)
+    plan = ds.plan("episode", np.random.default_rng(1))
+    assert sorted(k for k, _ in plan) == list(range(len(eps)))  # one start per episode per epoch
+    assert plan == ds.plan("episode", np.random.default_rng(1))
+    assert sorted(ds.plan("step", np.random.default_rng(1))) == [(k, s) for k in range(len(eps)) for s in range(T)]
+    with pytest.raises(ValueError, match="episode"):
+        ds.plan("random", np.random.default_rng(0))
+
+
+def test_datasets_name_missing_keys(data):
+    chunk = EpisodeStore.open(data["chunk"])
+    with pytest.raises(DatasetError, match=r"lacks keys \['base_action', 'residual'\]"):
+        ResidualDataset([chunk], all_episodes([chunk]), ("front", "wrist"), HW)
+
+
+def test_images_of_another_size_are_resized(data):
+    store = EpisodeStore.open(data["chunk2"])  # 48x64 images
+    ds = ChunkDataset([store], all_episodes([store]), ("front", "wrist"), HW, chunk_size=6)
+    assert ds[(0, 0)]["images"].shape == (2, *HW, 3)
+
+
+def test_train_writes_checkpoints_metrics_and_loads(data, tmp_path):
+    cfg = tiny_train_config("base", [data["chunk"], data["chunk2"]], tmp_path / "run", checkpoint_every=2)
+    last = train(cfg)
+    assert last == tmp_path / "run" / "last.pt"
+    assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir()) == ["epoch_0002.pt", "epoch_0003.pt"]
+    rows = list(csv.DictReader((tmp_path / "run" / "metrics.csv").open()))
+    assert [int(r["epoch"]) for r in rows] == [1, 2, 3]
+    for col in ("train_loss", "train_action_l1", "train_kl", "train_wrench_l1", "val_loss", "val_action_l1_prior"):
+        assert np.isfinite(float(rows[-1][col])), col
+    saved = json.loads((tmp_path / "run" / "train_config.json").read_text())
+    assert saved["policy_type"] == "base" and saved["policy"]["d_model"] == 32
+    pol = load_policy(last)
+    assert pol.type == "base" and pol.meta["epoch"] == 3 and pol.normalizer.fitted
+    assert pol.meta["train_config"]["data"] == [data["chunk"], data["chunk2"]]
+    # statistics come from the data, not identity
+    assert abs(float(pol.normalizer.ee_pose_mean[2])) > 0.1
+
+
+def test_resume_continues_exactly(data, tmp_path):
+    straight = train(tiny_train_config("act", [data["chunk"]], tmp_path / "a", epochs=4))
+    train(tiny_train_config("act", [data["chunk"]], tmp_path / "b", epochs=2))
+    resumed = train(tiny_train_config("act", [data["chunk"]], tmp_path / "b", epochs=4, resume=True))
+    sa = torch.load(straight, weights_only=True)["model"]
+    sb = torch.load(resumed, weights_only=True)["model"]
+    for k in sa:
+        torch.testing.assert_close(sa[k], sb[k], rtol=1e-5, atol=1e-6, msg=k)
+    rows = list(csv.DictReader((tmp_path / "b" / "metrics.csv").open()))
+    assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4]
+
+
+def test_run_directory_guards(data, tmp_path):
+    with pytest.raises(RunDirError, match="no checkpoint"):
+        train(tiny_train_config("act", [data["chunk"]], tmp_path / "none", resume=True))
+    train(tiny_train_config("act", [data["chunk"]], tmp_path / "run", epochs=1))
+    with pytest.raises(RunDirError, match="--resume"):
+        train(tiny_train_config("act", [data["chunk"]], tmp_path / "run", epochs=1))
+    other = tiny_train_config("act", [data["chunk"]], tmp_path / "run", epochs=2, resume=True)
+    other = dataclasses.replace(other, policy=dataclasses.replace(other.policy, d_model=64))
+    with pytest.raises(CheckpointMismatchError, match="d_model"):
+        train(other)
+
+
+def test_finetune_from_init_keeps_statistics_and_checks_architecture(data, tmp_path):
+    base = train(tiny_train_config("base", [data["chunk"]], tmp_path / "base", epochs=1))
+    src = load_policy(base)
+    ft = train(tiny_train_config("base", [data["chunk2"]], tmp_path / "ft", epochs=1, init=str(base)))
+    tuned = load_policy(ft)
+    torch.testing.assert_close(tuned.normalizer.ee_pose_mean, src.normalizer.ee_pose_mean)
+    bad = tiny_train_config("base", [data["chunk2"]], tmp_path / "bad", epochs=1, init=str(base))
+    bad = dataclasses.replace(bad, policy=dataclasses.replace(bad.policy, n_heads=4))
+    with pytest.raises(CheckpointMismatchError, match="n_heads"):
+        train(bad)
+    with pytest.raises(CheckpointMismatchError, match="expected 'act'"):
+        train(tiny_train_config("act", [data["chunk2"]], tmp_path / "bad2", epochs=1, init=str(base)))
+
+
+def test_train_residual_on_residual_store(data, tmp_path):
+    cfg = tiny_train_config("residual", [data["residual"]], tmp_path / "res", epochs=2)
+    assert cfg.sampling == "step"
+    pol = load_policy(train(cfg))
+    assert pol.type == "residual"
+    rows = list(csv.DictReader((tmp_path / "res" / "metrics.csv").open()))
+    assert "train_residual_l1" in rows[0] and float(rows[0]["samples_per_s"]) > 0
+    with pytest.raises(DatasetError, match="base_action"):
+        train(tiny_train_config("residual", [data["chunk"]], tmp_path / "res2", epochs=1))
+
+
+def test_cli_parser_builds_config(data, tmp_path):
+    parser = argparse.ArgumentParser(prog="terdagger")
+    add_train_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["train", "--policy", "filic", "--data", data["chunk"], data["chunk2"], "--out",
+                              str(tmp_path / "x"), "--epochs", "7", "--seed", "3", "--set", "d_model=128",
+                              "--set", "cnn_channels=8,16,32", "--no-progress"])
+    assert args.func.__name__ == "run_train"
+    cfg = config_from_args(args)
+    assert cfg.policy.type == "filic" and cfg.policy.d_model == 128 and cfg.policy.cnn_channels == (8, 16, 32)
+    assert cfg.epochs == 7 and cfg.seed == 3 and cfg.data == (data["chunk"], data["chunk2"])
+    assert cfg.device == "auto" and cfg.profile == "cpu" and not cfg.progress
+    bad = parser.parse_args(["train", "--policy", "act", "--data", "d", "--out", "o", "--set", "d_modle=3"])
+    with pytest.raises(PolicyConfigError, match="valid fields"):
+        config_from_args(bad)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["train", "--policy", "diffusion", "--data", "d", "--out", "o"])
+
+
+def test_profiles():
+    for t in ("act", "filic", "base"):
+        paper = policy_config("paper", t)
+        assert (paper.d_model, paper.dim_feedforward, paper.n_heads) == (512, 3200, 8)
+        assert (paper.n_encoder_layers, paper.n_decoder_layers, paper.n_vae_encoder_layers) == (4, 7, 4)
+        assert paper.image_hw == (480, 640) and paper.backbone == "resnet18" and paper.chunk_size == 100
+        assert paper.kl_weight == 10 and train_defaults("paper", t).epochs == 2000
+        cpu = policy_config("cpu", t)
+        assert cpu.image_hw == (120, 160) and cpu.d_model == 256 and cpu.chunk_size == 100
+    res = policy_config("paper", "residual")
+    assert (res.n_layers, res.d_model, res.n_heads, res.backbone) == (2, 256, 8, "resnet18")
+    assert train_defaults("paper", "residual").epochs == 200 and train_defaults("paper", "base").finetune_epochs == 200
+    with pytest.raises(ValueError, match="cpu"):
+        policy_config("gpu", "base")
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
