@@ -350,3 +350,14 @@ def test_quaternion_sign_does_not_change_statistics():
     for k in a:
         np.testing.assert_allclose(a[k], b[k], atol=1e-12)
     assert a["ee_pose_std"][4] < 0.01  # not inflated by sign flips
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy_type", POLICY_TYPES)
+def test_paper_profile_runs_at_480x640(policy_type):
+    pol = build_policy(policy_config("paper", policy_type))
+    obs, base_action = observation(hw=(480, 640))
+    out = run_policy(pol, obs, base_action)
+    assert out.shape == ((6,) if policy_type == "residual" else (100, 13 if policy_type == "base" else 7))
+    n_params = sum(p.numel() for p in pol.model.parameters())
+    assert n_params > (10e6 if policy_type == "residual" else 80e6)
