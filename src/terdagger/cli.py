@@ -50,6 +50,37 @@ def _cmd_collect(args) -> int:
     return 0
 
 
+def _cmd_eval(args) -> int:
+    import json
+
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from terdagger.experiments.evaluate import evaluate_policy
+
+    _task_list([args.task])
+    with Progress() as prog:
+        bar = prog.add_task(f"eval {args.task}", total=args.episodes)
+        res = evaluate_policy(args.task, args.policy, args.residual, args.episodes, args.seed0, args.workers,
+                              progress=lambda: prog.advance(bar))
+    lo, hi = res.ci95
+    Console().print(f"{args.task}: success {100 * res.rate:.1f} % ({sum(res.success)}/{len(res.success)}), "
+                    f"95 % CI [{100 * lo:.1f}, {100 * hi:.1f}] %; terminations "
+                    f"{ {t: res.terminations.count(t) for t in sorted(set(res.terminations))} }")
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(res.to_json(), indent=1))
+    return 0
+
+
+def _cmd_detect_eval(args) -> int:
+    from terdagger.experiments.detection import detect_eval
+
+    _task_list([args.task])
+    detect_eval(args.task, args.policy, args.episodes, args.out, args.seed0, args.stride, args.workers)
+    return 0
+
+
 def _cmd_tasks(args) -> int:
     from rich.console import Console
     from rich.table import Table
@@ -103,6 +134,32 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--quality", choices=["fast", "full"], default="fast")
     c.add_argument("--seed", type=int, default=0, help="seed of the first episode (episode seeds follow)")
     c.set_defaults(func=_cmd_collect)
+
+    e = sub.add_parser("eval", help="success rate of a base (+ residual) policy over seeded trials",
+                       description="Roll out a trained policy (optionally with a residual) on N seeds and report "
+                                   "the success rate with a 95 % Wilson interval.")
+    e.add_argument("--task", required=True)
+    e.add_argument("--policy", type=Path, required=True, help="base / act / filic checkpoint")
+    e.add_argument("--residual", type=Path, default=None, help="residual checkpoint (optional)")
+    e.add_argument("--episodes", type=int, default=50)
+    e.add_argument("--seed0", type=int, default=100_000, help="first evaluation seed (demos use seeds from 0)")
+    e.add_argument("--workers", type=int, default=1, help="worker processes")
+    e.add_argument("--out", type=Path, default=None, help="write the result JSON here")
+    e.set_defaults(func=_cmd_eval)
+
+    de = sub.add_parser("detect-eval", help="evaluate the failure detectors (paper Tables 2 and 3)",
+                        description="Roll out a base policy, score the force, position, KL and reconstruction "
+                                    "detectors, choose each threshold at 100 % recall of failures, write the "
+                                    "tables (markdown, JSON), a figure of the score traces, and save the "
+                                    "thresholds beside the checkpoint (thresholds.json).")
+    de.add_argument("--task", required=True)
+    de.add_argument("--policy", type=Path, required=True, help="base policy checkpoint")
+    de.add_argument("--episodes", type=int, default=50)
+    de.add_argument("--out", type=Path, default=Path("results/detection"))
+    de.add_argument("--seed0", type=int, default=100_000)
+    de.add_argument("--stride", type=int, default=5, help="steps between KL / reconstruction evaluations")
+    de.add_argument("--workers", type=int, default=1)
+    de.set_defaults(func=_cmd_detect_eval)
 
     t = sub.add_parser("tasks", help="list the registered tasks")
     t.set_defaults(func=_cmd_tasks)

@@ -1,0 +1,1 @@
+"""Experiments: policy evaluation, detector evaluation, the DAgger rounds, baselines and the reproduction."""

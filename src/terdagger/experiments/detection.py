@@ -1,0 +1,214 @@
+"""Detector evaluation (the paper's Tables 2 and 3): roll out a base policy, score every detector, choose
+thresholds at 100 % recall of failures, report precision / recall, plus a split-half estimate.
+
+Scores per policy step ``t`` (steps where a score is not defined yet count as 0):
+* ``force``    ``||F_hat_t - F_t||_1``, the base policy's predicted wrench for now vs the measured one;
+* ``position`` ``||p_hat_t - p_t||_2``, the base target for now vs the measured TCP position [m];
+* ``kl``       KL(q(z | x_{t-n}, A_{t-n:t}, F_{t-n+1:t+1}) || N(0, I)): the paper leaves the test-time input of
+  the CVAE encoder open; we feed it what was actually executed and measured over the last n steps (the
+  encoder's training input is the same window, in the future direction), so the score asks "was the last
+  chunk of behaviour like the demonstrations?";
+* ``recon``    the mean position distance between that executed window and its reconstruction through the
+  encoder (z = posterior mean) and the decoder conditioned on the observation at t - n [m].
+``kl`` and ``recon`` are computed every ``stride`` steps (held in between) and need n = chunk steps of history.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from terdagger.detect import choose_threshold, evaluate_detectors, kl_to_standard_normal
+from terdagger.experiments.evaluate import EVAL_SEED0, make_env_for, make_runner
+
+DETECTOR_NAMES = ("kl", "recon", "position", "force")
+
+
+def score_rollout(policy, r, stride: int = 5) -> dict[str, np.ndarray]:
+    """All four score traces ``(T,)`` of a recorded rollout ``r`` (see the module docstring)."""
+    A = r.arrays
+    T = r.steps
+    force = np.nan_to_num(np.abs(A["pred_wrench"] - A["ee_wrench"]).sum(axis=1), nan=0.0)
+    position = np.linalg.norm(A["pred_pose"][:, :3] - A["ee_pose"][:, :3], axis=1)
+    position[0] = 0.0  # no prediction before the first action
+    kl = np.zeros(T)
+    recon = np.zeros(T)
+    n = policy.chunk_size
+    last_kl = last_rec = 0.0
+    for t in range(T):
+        if t >= n and (t - n) % stride == 0:
+            s = t - n
+            obs = {k: A[k][s] for k in ("front", "wrist", "ee_pose", "ee_wrench")}
+            actions = A["action"][s:t]
+            wrenches = A["ee_wrench"][s + 1:t + 1]
+            mu, logvar = policy.posterior(obs, actions, wrenches)
+            last_kl = kl_to_standard_normal(mu, logvar)
+            rec = policy.reconstruct(obs, actions, wrenches)
+            last_rec = float(np.mean(np.linalg.norm(rec[:, :3] - actions[:, :3], axis=1)))
+        kl[t], recon[t] = last_kl, last_rec
+    return {"kl": kl, "recon": recon, "position": position, "force": force}
+
+
+def _det_trial(args) -> dict:
+    task, policy_path, seed, stride, threads, max_steps = args
+    import torch
+
+    from terdagger.runtime import run_policy
+
+    torch.set_num_threads(threads)
+    runner = make_runner(policy_path, None)
+    env = make_env_for(task, runner)
+    r = run_policy(env, runner, seed, record_images=True, max_steps=max_steps)
+    traces = score_rollout(runner.base.policy, r, stride)
+    return {"seed": seed, "success": bool(r.success), "termination": str(r.termination), "steps": int(r.steps),
+            "traces": {k: v.tolist() for k, v in traces.items()}}
+
+
+def run_detection_episodes(task: str, policy: str | Path, episodes: int, seed0: int = EVAL_SEED0, stride: int = 5,
+                           workers: int = 1, threads: int = 1, progress=None, max_steps: int | None = None) -> list[dict]:
+    jobs = [(task, str(policy), seed0 + i, stride, threads, max_steps) for i in range(episodes)]
+    out = []
+    if workers <= 1:
+        for j in jobs:
+            out.append(_det_trial(j))
+            if progress:
+                progress()
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for res in pool.map(_det_trial, jobs):
+                out.append(res)
+                if progress:
+                    progress()
+    return out
+
+
+def summarise(task: str, episodes: list[dict], fps: float = 50.0, seed: int = 0) -> dict:
+    """Table 2 (precision / recall at the 100 %-recall threshold on all episodes) and Table 3 (thresholds),
+    plus split-half precision / recall, false alarms per successful episode and lead times."""
+    failed = np.array([not e["success"] for e in episodes])
+    traces = {d: [np.asarray(e["traces"][d]) for e in episodes] for d in DETECTOR_NAMES}
+    maxima = {d: np.array([t.max() for t in traces[d]]) for d in DETECTOR_NAMES}
+    result = {"task": task, "episodes": len(episodes), "failures": int(failed.sum()), "detectors": {}}
+    if not failed.any() or failed.all():
+        result["note"] = ("all episodes succeeded" if not failed.any() else "all episodes failed") + \
+                         ": the 100 %-recall threshold is undefined or trivial; no table"
+        return result
+    failure_steps = [e["steps"] - 1 if not e["success"] else None for e in episodes]
+    split = evaluate_detectors(traces, failed, failure_steps, fps, seed)
+    for d in DETECTOR_NAMES:
+        ch = choose_threshold(maxima[d], failed)
+        rep = split[d]
+        leads = rep.lead_times_s[np.isfinite(rep.lead_times_s)]
+        result["detectors"][d] = {
+            "threshold": ch.threshold, "precision": ch.confusion.precision, "recall": ch.confusion.recall,
+            "tp": ch.confusion.tp, "fp": ch.confusion.fp, "fn": ch.confusion.fn, "tn": ch.confusion.tn,
+            "note": ch.note,
+            "split": {"threshold": rep.threshold, "precision": rep.evaluation.precision,
+                      "recall": rep.evaluation.recall, "false_alarms_per_success": rep.false_alarms_per_success,
+                      "lead_time_s_median": float(np.median(leads)) if leads.size else None,
+                      "missed_failures": int(np.sum(~np.isfinite(rep.lead_times_s)))},
+        }
+    return result
+
+
+def markdown(summary: dict) -> str:
+    t = summary["task"]
+    lines = [f"## Failure detection, {t} ({summary['episodes']} episodes, {summary['failures']} failures)", ""]
+    if "note" in summary:
+        return "\n".join(lines + [summary["note"], ""])
+    D = summary["detectors"]
+    names = {"kl": "KL loss", "recon": "Reconstruction loss", "position": "Position prediction error",
+             "force": "Force prediction error (ours)"}
+    lines += ["Table 2 (threshold chosen on all episodes at 100 % recall of failures):", "",
+              "| metric | " + " | ".join(names[d] for d in DETECTOR_NAMES) + " |",
+              "|---|" + "---|" * len(DETECTOR_NAMES),
+              "| precision [%] | " + " | ".join(f"{100 * D[d]['precision']:.0f}" for d in DETECTOR_NAMES) + " |",
+              "| recall [%] | " + " | ".join(f"{100 * D[d]['recall']:.0f}" for d in DETECTOR_NAMES) + " |", "",
+              "Table 3 (thresholds):", "",
+              "| KL | Recon. [m] | Pos. [m] | Force [N+Nm] |", "|---|---|---|---|",
+              "| " + " | ".join(f"{D[d]['threshold']:.4g}" for d in DETECTOR_NAMES) + " |", "",
+              "Beyond the paper: threshold chosen on one half, measured on the other:", "",
+              "| detector | precision [%] | recall [%] | false alarms / success | median lead time [s] |",
+              "|---|---|---|---|---|"]
+    for d in DETECTOR_NAMES:
+        s = D[d]["split"]
+        p = "n/a" if s["precision"] != s["precision"] else f"{100 * s['precision']:.0f}"
+        lead = "n/a" if s["lead_time_s_median"] is None else f"{s['lead_time_s_median']:.2f}"
+        lines.append(f"| {names[d]} | {p} | {100 * s['recall']:.0f} | {s['false_alarms_per_success']:.2f} | {lead} |")
+    return "\n".join(lines + [""])
+
+
+def plot_traces(episodes: list[dict], summary: dict, path: Path, fps: float = 50.0) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(14, 3.2))
+    for ax, d in zip(axes, DETECTOR_NAMES):
+        for e in episodes:
+            tr = np.asarray(e["traces"][d])
+            ax.plot(np.arange(tr.size) / fps, tr, color="#c0392b" if not e["success"] else "#27ae60",
+                    lw=0.8, alpha=0.6)
+        c = summary.get("detectors", {}).get(d, {}).get("threshold")
+        if c is not None:
+            ax.axhline(c, color="k", ls="--", lw=1)
+        ax.set_title(d)
+        ax.set_xlabel("time [s]")
+    axes[0].plot([], [], color="#c0392b", label="failed")
+    axes[0].plot([], [], color="#27ae60", label="succeeded")
+    axes[0].plot([], [], color="k", ls="--", label="threshold")
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"detector scores, {summary['task']}")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def save_thresholds(policy_path: str | Path, task: str, summary: dict) -> Path:
+    """Merge this task's thresholds into ``thresholds.json`` beside the checkpoint (read by the DAgger loop)."""
+    path = Path(policy_path).parent / "thresholds.json"
+    data = json.loads(path.read_text()) if path.exists() else {}
+    data[task] = {d: v["threshold"] for d, v in summary.get("detectors", {}).items()}
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+    return path
+
+
+def load_threshold(policy_path: str | Path, task: str, detector: str = "force") -> float:
+    path = Path(policy_path).parent / "thresholds.json"
+    if not path.exists():
+        raise FileNotFoundError(f"no thresholds beside {policy_path}: run `terdagger detect-eval` first")
+    data = json.loads(path.read_text())
+    if task not in data or detector not in data[task]:
+        raise KeyError(f"{path} has no {detector!r} threshold for task {task!r} (has: {data})")
+    return float(data[task][detector])
+
+
+def detect_eval(task: str, policy: str | Path, episodes: int, out: Path, seed0: int = EVAL_SEED0, stride: int = 5,
+                workers: int = 1, threads: int = 1, console=None, max_steps: int | None = None) -> dict:
+    from rich.console import Console
+    from rich.progress import Progress
+
+    console = console or Console()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    with Progress(console=console) as prog:
+        bar = prog.add_task(f"detect-eval {task}", total=episodes)
+        eps = run_detection_episodes(task, policy, episodes, seed0, stride, workers, threads,
+                                     lambda: prog.advance(bar), max_steps)
+    summary = summarise(task, eps)
+    (out / f"detection_{task}.json").write_text(json.dumps({"summary": summary, "episodes": eps}))
+    (out / f"detection_{task}.md").write_text(markdown(summary))
+    plot_traces(eps, summary, out / f"detection_{task}.png")
+    if summary.get("detectors"):
+        save_thresholds(policy, task, summary)
+    console.print(markdown(summary))
+    return summary

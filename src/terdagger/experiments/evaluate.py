@@ -1,0 +1,110 @@
+"""Success rate of a base (+ residual) policy over seeded trials, in worker processes.
+
+Evaluation seeds start at ``EVAL_SEED0`` so they never coincide with the seeds demonstrations were
+recorded with (those start at 0).
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from terdagger.experiments.stats import wilson_interval
+
+EVAL_SEED0 = 100_000
+
+
+@dataclass
+class EvalResult:
+    task: str
+    policy: str
+    residual: str | None
+    seeds: list[int]
+    success: list[bool]
+    terminations: list[str]
+    steps: list[int]
+    residual_clips: int = 0
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def rate(self) -> float:
+        return float(np.mean(self.success)) if self.success else float("nan")
+
+    @property
+    def ci95(self) -> tuple[float, float]:
+        return wilson_interval(int(np.sum(self.success)), len(self.success))
+
+    def to_json(self) -> dict:
+        return {"task": self.task, "policy": self.policy, "residual": self.residual, "seeds": self.seeds,
+                "success": self.success, "terminations": self.terminations, "steps": self.steps,
+                "rate": self.rate, "ci95": list(self.ci95), "residual_clips": self.residual_clips, **self.extra}
+
+
+_CACHE: dict = {}
+
+
+def make_runner(policy_path: str, residual_path: str | None, n_exec: int | None = None, device: str = "cpu"):
+    """Receding-horizon runner; ``n_exec`` defaults to half the chunk (the paper: 50 of 100)."""
+    from terdagger.policies import BasePolicyRunner, ResidualRunner, load_policy
+
+    key = (policy_path, residual_path, n_exec)
+    if key not in _CACHE:
+        base = load_policy(policy_path, device)
+        n_exec = n_exec or max(1, base.chunk_size // 2)
+        res = load_policy(residual_path, device, expect_type="residual") if residual_path else None
+        _CACHE[key] = ResidualRunner(BasePolicyRunner(base, n_exec=n_exec), res)
+    return _CACHE[key]
+
+
+def make_env_for(task: str, runner):
+    from terdagger.sim import InsertionEnv
+
+    hw = tuple(runner.base.policy.config.image_hw)
+    key = ("env", task, hw)
+    if key not in _CACHE:
+        _CACHE[key] = InsertionEnv(task, image_hw=hw)
+    return _CACHE[key]
+
+
+def _trial(args) -> tuple[int, bool, str, int, int]:
+    task, policy_path, residual_path, seed, threads, max_steps = args
+    import torch
+
+    from terdagger.runtime import run_policy
+
+    torch.set_num_threads(threads)
+    runner = make_runner(policy_path, residual_path)
+    env = make_env_for(task, runner)
+    r = run_policy(env, runner, seed, max_steps=max_steps)
+    return seed, bool(r.success), str(r.termination), int(r.steps), int(r.residual_clips)
+
+
+def evaluate_policy(task: str, policy: str | Path, residual: str | Path | None = None, episodes: int = 50,
+                    seed0: int = EVAL_SEED0, workers: int = 1, threads: int = 1, progress=None,
+                    max_steps: int | None = None) -> EvalResult:
+    """Roll out ``policy`` (+ ``residual``) on ``episodes`` seeds ``seed0, seed0 + 1, ...``."""
+    jobs = [(task, str(policy), str(residual) if residual else None, seed0 + i, threads, max_steps)
+            for i in range(episodes)]
+    res = EvalResult(task, str(policy), str(residual) if residual else None, [], [], [], [])
+    if workers <= 1:
+        it = map(_trial, jobs)
+        pool = None
+    else:
+        pool = ProcessPoolExecutor(max_workers=workers)
+        it = pool.map(_trial, jobs)
+    try:
+        for seed, ok, term, steps, clips in it:
+            res.seeds.append(seed)
+            res.success.append(ok)
+            res.terminations.append(term)
+            res.steps.append(steps)
+            res.residual_clips += clips
+            if progress is not None:
+                progress()
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    return res
