@@ -62,7 +62,7 @@ def measure_loader(hw: tuple[int, int], batches: int) -> dict:
 
 
 def measure_one(profile: str, policy_type: str, hw: tuple[int, int], train_reps: int, infer_reps: int,
-                device: str, threads: int) -> dict:
+                device: str, threads: int, warmup: int = 1) -> dict:
     import dataclasses
 
     import numpy as np
@@ -105,7 +105,7 @@ def measure_one(profile: str, policy_type: str, hw: tuple[int, int], train_reps:
         sync()
 
     model.train()
-    train_t = _timed(train_step, train_reps, warmup=1)
+    train_t = _timed(train_step, train_reps, warmup=warmup)
     model.eval()
     obs = {"front": rng.integers(0, 256, (*hw, 3), dtype=np.uint8), "wrist": rng.integers(0, 256, (*hw, 3), dtype=np.uint8),
            "ee_pose": pose.numpy().astype(np.float64), "ee_wrench": np.zeros(6)}
@@ -115,7 +115,7 @@ def measure_one(profile: str, policy_type: str, hw: tuple[int, int], train_reps:
     else:
         def infer():
             pol.predict_chunk(obs)
-    infer_t = _timed(infer, infer_reps, warmup=2)
+    infer_t = _timed(infer, infer_reps, warmup=max(1, min(2, warmup + 1)))
     out = {
         "profile": profile, "policy": policy_type, "image_hw": list(hw), "device": str(dev),
         "threads": torch.get_num_threads(), "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
@@ -146,6 +146,10 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
     p.add_argument("--device", default="cpu", help="cpu (default), cuda or auto")
     p.add_argument("--policies", default=",".join(POLICIES), help="comma-separated subset")
+    p.add_argument("--paper-policies", default="base,residual",
+                   help="policies measured with the paper profile under --paper (default base,residual: each "
+                        "chunk policy takes minutes per training step on a CPU)")
+    p.add_argument("--warmup", type=int, default=1, help=argparse.SUPPRESS)
     p.add_argument("--one", nargs=3, metavar=("PROFILE", "POLICY", "HxW"), help=argparse.SUPPRESS)
     p.add_argument("--loader", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -155,19 +159,20 @@ def main() -> None:
     if args.one:
         profile, policy, hw = args.one
         h, w = (int(x) for x in hw.split("x"))
-        print(json.dumps(measure_one(profile, policy, (h, w), args.reps, args.infer_reps, args.device, args.threads)))
+        print(json.dumps(measure_one(profile, policy, (h, w), args.reps, args.infer_reps, args.device, args.threads,
+                                     args.warmup)))
         return
 
     policies = [x for x in args.policies.split(",") if x]
-    runs = [("cpu", pol, "120x160", args.reps, args.infer_reps) for pol in policies]
-    if args.paper:  # slow on a CPU: fewer repetitions
-        runs += [("cpu", pol, "480x640", max(2, args.reps // 2), max(3, args.infer_reps // 4)) for pol in policies]
-        runs += [("paper", pol, "480x640", 2, 3) for pol in policies]
+    runs = [("cpu", pol, "120x160", args.reps, args.infer_reps, 1) for pol in policies]
+    if args.paper:  # slow on a CPU: fewer repetitions; the paper profile one training step, no warm-up
+        runs += [("cpu", pol, "480x640", max(2, args.reps // 2), max(3, args.infer_reps // 4), 1) for pol in policies]
+        runs += [("paper", pol, "480x640", 1, 2, 0) for pol in args.paper_policies.split(",") if pol]
     results: dict[str, dict] = {}
-    for profile, pol, hw, reps, ireps in runs:
+    for profile, pol, hw, reps, ireps, warmup in runs:
         key = f"{profile}_{hw}"
         common = ["--reps", str(reps), "--infer-reps", str(ireps), "--threads", str(args.threads),
-                  "--device", args.device]
+                  "--device", args.device, "--warmup", str(warmup)]
         r = _subprocess(["--one", profile, pol, hw, *common])
         results.setdefault(key, {})[pol] = r
         print(f"{key:16s} {pol:8s} " + (

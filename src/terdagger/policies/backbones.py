@@ -154,8 +154,11 @@ class ImageTokenizer(nn.Module):
         self.proj = nn.Conv2d(c, d_model, kernel_size=1)
         self.camera_embed = nn.Parameter(torch.zeros(n_cameras, d_model))
         nn.init.normal_(self.camera_embed, std=0.02)
+        probe = self.backbones[0]
+        probe.eval()  # a shape probe must not touch BatchNorm's running statistics
         with torch.no_grad():
-            fh, fw = self.backbones[0](torch.zeros(1, 3, *self.image_hw)).shape[-2:]
+            fh, fw = probe(torch.zeros(1, 3, *self.image_hw)).shape[-2:]
+        probe.train()
         self.feature_hw = (int(fh), int(fw))
         self.register_buffer("pos_2d", sine_embedding_2d(fh, fw, d_model), persistent=False)  # (h*w, D)
 
