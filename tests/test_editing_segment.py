@@ -112,6 +112,25 @@ def test_unchanged_when_base_already_ends_at_target_and_is_constant():
         np.testing.assert_allclose(seg, base[2:], atol=1e-12)
 
 
+def test_limiting_weights():
+    rng = np.random.default_rng(1)
+    base = random_trajectory(rng, 8)
+    target = random_trajectory(rng, 1)[0]
+    # λ_s = 0: nothing couples the rows, the free rows stay on the base
+    seg = edit_segment(base, 7, target, n_points=5, lambda_s=0.0)
+    assert same_rotations(seg[:-1], base[2:-1], atol=1e-12)
+    # λ_q^f = 0 with the hard endpoint: nothing holds the orientations, they all become the target's
+    seg = edit_segment(base, 7, target, n_points=5, lambda_q=(0.0, 0.5, 0.5))
+    np.testing.assert_allclose(np.abs(seg[:, 3:] @ target[3:]), 1.0, atol=1e-10)
+    # λ_s -> inf: the segment collapses onto the target
+    seg = edit_segment(base, 7, target, n_points=5, lambda_s=1e9)
+    assert same_rotations(seg, np.tile(target, (6, 1)), atol=1e-6)
+    # soft endpoint, all weights zero: positions keep the base (fidelity weight 1); the orientation
+    # objective is constant and the solver keeps the base rows rather than wandering
+    seg = edit_segment(base, 7, target, n_points=5, lambda_s=0.0, lambda_e=0.0, lambda_q=(0, 0, 0), hard_endpoint=False)
+    assert same_rotations(seg, base[2:], atol=1e-9)
+
+
 def test_segment_objective_by_hand():
     base = np.array([pose([0, 0, 0]), pose([0.1, 0, 0])])
     target = pose([0.1, 0, 0], rz(np.pi / 2))  # <q_1, q_h> = cos(pi/4)
