@@ -62,7 +62,7 @@ def _cmd_eval(args) -> int:
     with Progress() as prog:
         bar = prog.add_task(f"eval {args.task}", total=args.episodes)
         res = evaluate_policy(args.task, args.policy, args.residual, args.episodes, args.seed0, args.workers,
-                              progress=lambda: prog.advance(bar))
+                              progress=lambda: prog.advance(bar), max_steps=args.max_steps)
     lo, hi = res.ci95
     Console().print(f"{args.task}: success {100 * res.rate:.1f} % ({sum(res.success)}/{len(res.success)}), "
                     f"95 % CI [{100 * lo:.1f}, {100 * hi:.1f}] %; terminations "
@@ -77,7 +77,25 @@ def _cmd_detect_eval(args) -> int:
     from terdagger.experiments.detection import detect_eval
 
     _task_list([args.task])
-    detect_eval(args.task, args.policy, args.episodes, args.out, args.seed0, args.stride, args.workers)
+    detect_eval(args.task, args.policy, args.episodes, args.out, args.seed0, args.stride, args.workers,
+                max_steps=args.max_steps)
+    return 0
+
+
+def _key_value(text: str) -> tuple[str, str]:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    k, v = text.split("=", 1)
+    return k.strip(), v.strip()
+
+
+def _cmd_dagger(args) -> int:
+    from terdagger.experiments.dagger import RoundConfig, run_round
+
+    _task_list([args.task])
+    run_round(RoundConfig(args.task, str(args.policy), str(args.out), args.corrections, args.profile, args.threshold,
+                          args.n_points, tuple(args.regions), args.residual_epochs, dict(args.overrides or []),
+                          args.eval_episodes, args.eval_max_steps, args.workers))
     return 0
 
 
@@ -145,6 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed0", type=int, default=100_000, help="first evaluation seed (demos use seeds from 0)")
     e.add_argument("--workers", type=int, default=1, help="worker processes")
     e.add_argument("--out", type=Path, default=None, help="write the result JSON here")
+    e.add_argument("--max-steps", type=int, default=None, help="cap episodes at this many steps (tests)")
     e.set_defaults(func=_cmd_eval)
 
     de = sub.add_parser("detect-eval", help="evaluate the failure detectors (paper Tables 2 and 3)",
@@ -159,7 +178,30 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--seed0", type=int, default=100_000)
     de.add_argument("--stride", type=int, default=5, help="steps between KL / reconstruction evaluations")
     de.add_argument("--workers", type=int, default=1)
+    de.add_argument("--max-steps", type=int, default=None, help="cap episodes at this many steps (tests)")
     de.set_defaults(func=_cmd_detect_eval)
+
+    dg = sub.add_parser("dagger", help="one TER-DAgger round: corrections, residual data, residual, evaluation",
+                        description="Roll out the base policy with the force detector until N corrections are "
+                                    "collected (the simulated human corrects at zero stiffness), edit the "
+                                    "trajectories into four-region residual samples, train the residual policy "
+                                    "and evaluate base + residual. Every stage resumes where it stopped.")
+    dg.add_argument("--task", required=True)
+    dg.add_argument("--policy", type=Path, required=True, help="base policy checkpoint")
+    dg.add_argument("--out", type=Path, required=True, help="round folder")
+    dg.add_argument("--corrections", type=int, default=50)
+    dg.add_argument("--profile", choices=["cpu", "paper"], default="cpu")
+    dg.add_argument("--threshold", type=float, default=None,
+                    help="force threshold [N+Nm] (default: thresholds.json beside the policy, from detect-eval)")
+    dg.add_argument("--n-points", type=int, default=20, help="N, the edited segment length")
+    dg.add_argument("--regions", nargs="+", default=["pre", "transition", "human", "post"])
+    dg.add_argument("--residual-epochs", type=int, default=None)
+    dg.add_argument("--set", dest="overrides", action="append", type=_key_value, default=None,
+                    metavar="KEY=VALUE", help="override a residual config field")
+    dg.add_argument("--eval-episodes", type=int, default=50)
+    dg.add_argument("--eval-max-steps", type=int, default=None, help="cap evaluation episodes (tests)")
+    dg.add_argument("--workers", type=int, default=1)
+    dg.set_defaults(func=_cmd_dagger)
 
     t = sub.add_parser("tasks", help="list the registered tasks")
     t.set_defaults(func=_cmd_tasks)

@@ -191,6 +191,11 @@ class InsertionEnv(gym.Env):
         truncated = termination == "timeout"
         return obs, reward, terminated, truncated, info
 
+    def begin_intervention(self) -> None:
+        """An intervention starts: its own step budget and jam counter (the episode's may be spent)."""
+        self._steps = 0
+        self._jam_count = 0
+
     # --- observation and privileged state -----------------------------------------------------------------
     def _observation(self) -> dict:
         s = self.robot.read_state()

@@ -50,6 +50,12 @@ class SimRobot(Robot):
         self._quat = np.zeros(4)
         self._pose = np.zeros(7)
         self._zeros = np.zeros(N_ARM)
+        self.hand = None  # optional 1 kHz external wrench source (a simulated human hand), see set_hand
+        try:
+            self._hand_body = model.body("plug").id  # where a hand pushes
+        except KeyError:
+            self._hand_body = model.body(model.site_bodyid[self.tcp_site]).id
+        self._qfrc_hand = np.zeros(model.nv)
         self._q_lo, self._q_hi = model.jnt_range[:N_ARM, 0].copy(), model.jnt_range[:N_ARM, 1].copy()
         self._has_dof_friction = bool(np.any(model.dof_frictionloss > 0))
         self._bind_views()
@@ -132,11 +138,33 @@ class SimRobot(Robot):
         """Hold the current pose (target := current TCP pose)."""
         self.controller.set_target(self.tcp_pose())
 
+    def set_hand(self, hand) -> None:
+        """Attach (or detach with None) a simulated hand: ``hand(pose (7,), twist (6,)) -> wrench (6,)`` at the
+        TCP, world frame, applied to the plug every 1 ms. Its joint torques count as external torques, as a
+        real FR3's torque sensors would see a person pushing the arm."""
+        self.hand = hand
+        if hand is None:
+            self.data.xfrc_applied[:] = 0.0
+
+    def _apply_hand(self) -> np.ndarray:
+        d, b = self.data, self._hand_body
+        pose = self._tcp_pose_into(self._pose)
+        w = np.asarray(self.hand(pose, self._J @ self._qvel), dtype=np.float64)
+        d.xfrc_applied[b, :3] = w[:3]
+        # the same wrench about the plug's centre of mass: m_com = m_tcp + (p_tcp - p_com) x f
+        d.xfrc_applied[b, 3:] = w[3:] + np.cross(pose[:3] - d.xipos[b], w[:3])
+        self._qfrc_hand[:] = 0.0
+        mujoco.mj_applyFT(self.model, d, w[:3], w[3:], pose[:3], b, self._qfrc_hand)
+        return self._qfrc_hand[:N_ARM]
+
     def control_step(self) -> None:
         """One 1 ms step: sense, control, integrate."""
         m, d = self.model, self.data
         mujoco.mj_step1(m, d)
         tau_ext = self.contact_joint_torques()
+        if self.hand is not None:
+            mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self.tcp_site)
+            tau_ext = tau_ext + self._apply_hand()
         if self.sensor is not None:
             tau_ext = self.sensor.read(tau_ext)
         self.estimator.update(tau_ext)

@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 
 from terdagger.policies.checkpoint import checkpoint_config, read_checkpoint
-from terdagger.policies.config import POLICY_TYPES, PolicyConfigError
+from terdagger.policies.config import POLICY_TYPES
 from terdagger.training.config import TrainConfig, make_train_config
 from terdagger.training.datasets import SAMPLINGS
 from terdagger.training.profiles import PROFILES
 
-log = logging.getLogger(__name__)
 
 DESCRIPTION = """\
 Train a policy on one or more episode stores.
@@ -105,13 +103,11 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 
 def run_train(args: argparse.Namespace) -> int:
+    """Handler of ``terdagger train``. Usage errors (bad options, a mismatched checkpoint or store, a
+    run directory that holds a run without ``--resume``) raise ``ValueError`` subclasses with the reason."""
     from terdagger.training.loop import train
 
-    try:
-        config = config_from_args(args)
-    except (ValueError, PolicyConfigError) as exc:
-        raise SystemExit(f"terdagger train: error: {exc}") from None
-    last = train(config)
+    last = train(config_from_args(args))
     print(f"last checkpoint: {last}")
     return 0
 
@@ -122,7 +118,10 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     add_train_parser(sub)
     args = parser.parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except ValueError as exc:  # PolicyConfigError, CheckpointError, DatasetError, RunDirError, ...
+        parser.exit(2, f"terdagger train: error: {exc}\n")
 
 
 if __name__ == "__main__":

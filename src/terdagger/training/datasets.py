@@ -127,8 +127,8 @@ class _EpisodeDataset(Dataset):
             img = np.asarray(self._images[j][cam][g])  # (H, W, 3) uint8
             if img.shape[:2] != self.image_hw:
                 img = _resize_uint8(img, self.image_hw)
-            imgs.append(torch.from_numpy(np.ascontiguousarray(img)))
-        return torch.stack(imgs)  # (K, H, W, 3)
+            imgs.append(img)
+        return torch.from_numpy(np.stack(imgs))  # (K, H, W, 3); numpy: no torch thread pool for a copy
 
     def plan(self, sampling: str, rng: np.random.Generator) -> list[tuple[int, int]]:
         """Items of one epoch: ``episode`` = one random start per episode (ACT's epoch), ``step`` =

@@ -51,7 +51,7 @@ log = logging.getLogger(__name__)
 NON_ARCHITECTURE_FIELDS = frozenset({"dropout", "kl_weight", "wrench_loss_weight", "max_dp_m", "max_dr_rad"})
 
 
-class RunDirError(RuntimeError):
+class RunDirError(ValueError):
     """The run directory does not fit the request (a run exists without --resume, or none with it)."""
 
 

@@ -1,0 +1,365 @@
+"""TER-DAgger's data collection and its derived training sets.
+
+One round (the paper does one):
+  1. ``collect_corrections``: roll out the base policy with the force detector; at its first alarm execution
+     pauses, stiffness goes to zero and the (simulated) human corrects; the base rollout up to the alarm and the
+     correction are stored as one episode of a *corrections store* (rollout rows ``source = 0``, correction rows
+     ``source = 1``, ``intervention`` set). Until ``n`` corrections are stored; resumable.
+     ``trigger="oracle"`` is HG-DAgger's expert: it watches the privileged state and takes over when failure is
+     anticipated (the plug within 5 mm of the socket top while laterally outside the capture range, or the
+     episode nearly out of time).
+  2. ``build_residual_store``: per correction, ``terdagger.editing.residual_samples`` over the base rollout
+     (poses, A_hat_{t+1}) and the human demonstration (the part from the approach pose on, with the base policy
+     re-evaluated on its observations under the same receding-horizon scheme), with images taken from the
+     row each sample's state came from.
+  3. ``build_corrected_store``: per correction, the corrected trajectory X_correct as a demonstration episode
+     (Retrain / Finetune baselines); ``build_takeover_store``: the raw takeovers (HG-DAgger).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from terdagger.data import EpisodeStore, Source, float_key, pose_key
+from terdagger.editing import REGIONS, apply_residual, correct_trajectory, residual_samples
+from terdagger.experts import HumanModel, correct
+from terdagger.experts.scripted import PHASE_INSERT, PHASE_REPOSITION
+
+OBS_KEYS = ("front", "wrist", "ee_pose", "ee_wrench", "joint_pos", "joint_vel", "joint_torque")
+DAGGER_SEED0 = 200_000  # rollouts for corrections (evaluation uses 100_000+, demonstrations 0+)
+TRIGGERS = ("force", "oracle")
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    task: str
+    policy: str  # base checkpoint
+    out: str  # corrections store
+    corrections: int = 50
+    trigger: str = "force"
+    threshold: float | None = None  # force threshold; None: thresholds.json beside the checkpoint
+    seed0: int = DAGGER_SEED0
+    max_rollouts: int = 400
+    human: HumanModel = field(default_factory=HumanModel)
+
+    def __post_init__(self) -> None:
+        if self.trigger not in TRIGGERS:
+            raise ValueError(f"unknown trigger {self.trigger!r}; valid: {', '.join(TRIGGERS)}")
+        if self.corrections < 1:
+            raise ValueError("corrections must be >= 1")
+
+
+class OracleTrigger:
+    """HG-DAgger's watching expert (privileged): anticipates failure from the simulator's state."""
+
+    name = "oracle"
+
+    def __init__(self, env, margin_m: float = 0.005, time_frac: float = 0.9) -> None:
+        self.env, self.margin_m, self.time_frac = env, margin_m, time_frac
+        self.reset()
+
+    def reset(self) -> None:
+        self.first_trigger = None
+        self.steps = 0
+
+    @property
+    def triggered(self) -> bool:
+        return self.first_trigger is not None
+
+    def update(self, step) -> float:
+        depth, lateral = self.env._insertion()
+        near = depth > -self.margin_m
+        score = float(near and lateral > self.env.task.capture_range_m) or float(
+            self.env._steps >= self.time_frac * self.env.max_steps)
+        if score > 0 and self.first_trigger is None:
+            self.first_trigger = self.steps
+        self.steps += 1
+        return score
+
+
+def _log_line(path: Path, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _read_log(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:  # a line cut by a crash: ignore it
+            continue
+    return out
+
+
+def human_base_actions(runner_factory, demo_obs: list[dict]) -> np.ndarray:
+    """A_hat^base_{t+1} on the human demonstration's observations, receding horizon from its first step."""
+    runner = runner_factory()
+    runner.reset()
+    return np.stack([runner.step(o)[0] for o in demo_obs])
+
+
+def collect_corrections(cfg: CollectConfig, progress=None, runner=None, env=None) -> EpisodeStore:
+    """Fill ``cfg.out`` with ``cfg.corrections`` corrections (resuming an interrupted collection)."""
+    from terdagger.detect import make_detector
+    from terdagger.experiments.detection import load_threshold
+    from terdagger.experiments.evaluate import make_env_for, make_runner
+    from terdagger.policies import BasePolicyRunner
+    from terdagger.runtime import run_policy
+
+    runner = runner or make_runner(cfg.policy, None)
+    env = env or make_env_for(cfg.task, runner)
+    base = runner.base.policy
+    hw = tuple(env.image_hw)
+    meta = {"task": cfg.task, "fps": 50, "kind": "corrections", "policy": str(cfg.policy), "trigger": cfg.trigger,
+            "human": json.loads(json.dumps(asdict(cfg.human), default=str))}
+    store = EpisodeStore.create(cfg.out, meta=meta, image_hw=hw, exist_ok=True, extra_keys={"base_action": pose_key()})
+    log_path = Path(cfg.out).with_suffix(".rollouts.jsonl")
+    log = _read_log(log_path)
+    stored_seeds = {store.episode_meta(i)["seed"] for i in range(len(store))}
+    done_seeds = {r["seed"] for r in log} | stored_seeds
+    seed = max(done_seeds, default=cfg.seed0 - 1) + 1
+    if cfg.trigger == "force":
+        c = cfg.threshold if cfg.threshold is not None else load_threshold(cfg.policy, cfg.task, "force")
+        detector = make_detector("force", c)
+    else:
+        detector = OracleTrigger(env)
+    n_exec = runner.base.n_exec
+    while len(store) < cfg.corrections:
+        if seed - cfg.seed0 >= cfg.max_rollouts:
+            raise RuntimeError(f"{len(store)} corrections after {cfg.max_rollouts} rollouts: the detector rarely "
+                               "fires; lower the threshold or raise max_rollouts")
+        rng = np.random.default_rng([seed, 11])
+        holder: dict = {}
+
+        def on_alarm(env_, obs, info, rollout):
+            depth, lateral = env_._insertion()
+            holder["oracle_false_alarm"] = bool(lateral <= env_.task.capture_range_m and depth < 0.0)
+            holder["correction"] = correct(env_, obs, rng, cfg.human)
+            return {"success": holder["correction"].success}
+
+        r = run_policy(env, runner, seed, detector=detector, on_alarm=on_alarm, record_images=True)
+        rec = {"seed": seed, "termination": r.termination, "alarm_step": r.alarm_step, "steps": r.steps}
+        corr = holder.get("correction")
+        if corr is not None:
+            rec.update(correction_success=corr.success, oracle_false_alarm=holder["oracle_false_alarm"])
+        if corr is not None and corr.success:
+            demo = corr.demo_slice()
+            demo_obs = corr.obs[demo]
+            hb = human_base_actions(lambda: BasePolicyRunner(base, n_exec=n_exec), demo_obs)
+            n_b = r.steps + 1  # rollout rows 0..alarm step
+            A = r.arrays
+            rows = {k: np.concatenate([A[k][:n_b], np.stack([o[k] for o in corr.obs])]) for k in OBS_KEYS}
+            base_act = np.concatenate([A["base_action"][:n_b], np.asarray(corr.actions)])
+            base_act[n_b + demo.start:] = hb  # reposition rows keep the hand's waypoint as a placeholder
+            rows.update(
+                action=np.concatenate([A["action"][:n_b], np.asarray(corr.actions)]),
+                base_action=base_act,
+                intervention=np.concatenate([np.zeros(n_b, bool), np.ones(len(corr.actions), bool)]),
+                phase=np.concatenate([np.full(n_b, -1), np.asarray(corr.phases)]).astype(np.int8),
+                source=np.concatenate([np.full(n_b, Source.POLICY), np.full(len(corr.actions), Source.CORRECTION)]).astype(np.int8),
+            )
+            store.add_episode(rows, {"seed": seed, "alarm_step": int(r.alarm_step), "n_rollout": n_b,
+                                     "demo_start": int(demo.start), "oracle_false_alarm": holder["oracle_false_alarm"],
+                                     "trigger": cfg.trigger})
+            if progress:
+                progress()
+        _log_line(log_path, rec)
+        seed += 1
+    return store
+
+
+def rollout_stats(corrections_path: str | Path) -> dict:
+    """Interventions and alarms of a collection, from its rollout log."""
+    log = _read_log(Path(corrections_path).with_suffix(".rollouts.jsonl"))
+    alarms = [r for r in log if r.get("alarm_step") is not None]
+    return {
+        "rollouts": len(log),
+        "interventions": len(alarms),
+        "successful_corrections": sum(bool(r.get("correction_success")) for r in alarms),
+        "oracle_false_alarms": sum(bool(r.get("oracle_false_alarm")) for r in alarms),
+        "no_alarm_success": sum(r["termination"] == "success" for r in log if r.get("alarm_step") is None),
+        "no_alarm_failure": sum(r["termination"] != "success" for r in log if r.get("alarm_step") is None),
+    }
+
+
+def _split(ep: dict, meta: dict) -> tuple[dict, dict]:
+    n_b = meta["n_rollout"]
+    s = n_b + meta["demo_start"]
+    base = {k: v[:n_b] for k, v in ep.items()}
+    human = {k: v[s:] for k, v in ep.items()}
+    return base, human
+
+
+def build_residual_store(corrections: str | Path, out: str | Path, n_points: int = 20,
+                         regions=("pre", "transition", "human", "post")) -> EpisodeStore:
+    """Residual training samples (the paper's four regions, or a subset) from a corrections store."""
+    src = EpisodeStore.open(corrections)
+    meta = {"task": src.meta["task"], "fps": 50, "kind": "residual", "n_points": int(n_points),
+            "regions": list(regions), "corrections": str(corrections)}
+    extra = {"base_action": pose_key("base action A_hat_{t+1}"), "residual": float_key(6, "float64", "dA_{t+1}")}
+    out_store = EpisodeStore.create(out, meta=meta, image_hw=src.image_hw, extra_keys=extra, exist_ok=True)
+    for i in range(len(out_store), len(src)):
+        ep = src.get_episode(i)
+        b, h = _split(ep, src.episode_meta(i))
+        smp = residual_samples(b["ee_pose"], b["base_action"], h["ee_pose"], h["base_action"], n_points=n_points,
+                               regions=tuple(regions))
+        rows = {k: np.empty((len(smp),) + ep[k].shape[1:], ep[k].dtype) for k in OBS_KEYS}
+        for j, (sr, t) in enumerate(zip(smp.source, smp.t)):
+            part = b if sr == 0 else h
+            for k in OBS_KEYS:
+                rows[k][j] = part[k][t]
+        rows["ee_pose"] = np.asarray(smp.state, dtype=np.float64)
+        rows.update(base_action=np.asarray(smp.base_action), residual=np.asarray(smp.residual),
+                    action=apply_residual(np.asarray(smp.base_action), np.asarray(smp.residual)),
+                    intervention=np.asarray(smp.region) != 0, phase=np.asarray(smp.region).astype(np.int8),
+                    source=np.asarray(smp.source).astype(np.int8))
+        out_store.add_episode(rows, {"correction": i, "k_star": int(smp.k_star), "start": int(smp.start)})
+    return out_store
+
+
+def build_corrected_store(corrections: str | Path, out: str | Path, n_points: int = 20) -> EpisodeStore:
+    """X_correct = [x_b[0..s-1], edited segment, x_h[1..]] of every correction, as demonstration episodes:
+    observation i is the rollout's for i <= k*, the human's (i - k*) after; action i = X_correct[i + 1]."""
+    src = EpisodeStore.open(corrections)
+    meta = {"task": src.meta["task"], "fps": 50, "kind": "corrected", "n_points": int(n_points),
+            "corrections": str(corrections)}
+    out_store = EpisodeStore.create(out, meta=meta, image_hw=src.image_hw, exist_ok=True)
+    for i in range(len(out_store), len(src)):
+        ep = src.get_episode(i)
+        b, h = _split(ep, src.episode_meta(i))
+        ct = correct_trajectory(b["ee_pose"], h["ee_pose"], n_points=n_points)
+        k = ct.k_star
+        X = np.asarray(ct.poses)
+        rows = {key: np.concatenate([b[key][:k + 1], h[key][1:]]) for key in OBS_KEYS}
+        n = len(rows["ee_pose"])
+        assert n == len(X), (n, len(X))
+        rows["action"] = np.concatenate([X[1:], X[-1:]])
+        rows.update(intervention=np.zeros(n, bool), phase=np.full(n, PHASE_INSERT, np.int8),
+                    source=np.concatenate([np.zeros(k + 1), np.ones(n - k - 1)]).astype(np.int8))
+        out_store.add_episode(rows, {"correction": i, "k_star": int(k), "start": int(ct.start)})
+    return out_store
+
+
+def build_takeover_store(corrections: str | Path, out: str | Path) -> EpisodeStore:
+    """HG-DAgger's aggregated data: the human takeover of every correction (observation, hand waypoint)."""
+    src = EpisodeStore.open(corrections)
+    meta = {"task": src.meta["task"], "fps": 50, "kind": "takeover", "corrections": str(corrections)}
+    out_store = EpisodeStore.create(out, meta=meta, image_hw=src.image_hw, exist_ok=True)
+    keep = (*OBS_KEYS, "action", "intervention", "phase", "source")
+    for i in range(len(out_store), len(src)):
+        ep = src.get_episode(i)
+        n_b = src.episode_meta(i)["n_rollout"]
+        rows = {k: ep[k][n_b:] for k in keep}
+        rows["phase"] = np.where(rows["phase"] < 0, PHASE_REPOSITION, rows["phase"]).astype(np.int8)
+        out_store.add_episode(rows, {"correction": i})
+    return out_store
+
+
+def region_subsets() -> list[tuple[str, ...]]:
+    """Table 5's eight subsets: 'pre' always, plus every subset of transition / human / post."""
+    others = REGIONS[1:]
+    subsets = []
+    for mask in range(8):
+        subsets.append(("pre", *[r for b, r in enumerate(others) if mask >> b & 1]))
+    return subsets
+
+
+def train_or_resume(profile: str, policy_type: str, data: list[str], out: str | Path, *, init: str | None = None,
+                    epochs: int | None = None, overrides: dict | None = None, threads: int = 0,
+                    progress: bool = True, seed: int = 0) -> Path:
+    """Train into ``out``; continue an interrupted run; skip a finished one. Returns ``out/last.pt``."""
+    from terdagger.policies import read_checkpoint
+    from terdagger.training.config import make_train_config
+    from terdagger.training.loop import train
+
+    out = Path(out)
+    last = out / "last.pt"
+    cfg = make_train_config(profile, policy_type, data, str(out), epochs=epochs, init=init, overrides=overrides,
+                            threads=threads, progress=progress, seed=seed)
+    if last.is_file():
+        ckpt = read_checkpoint(last)
+        if int(ckpt.get("train_state", {}).get("epoch", 0)) >= cfg.epochs:
+            return last
+        from dataclasses import replace
+
+        cfg = replace(cfg, resume=True, init=None)
+    return train(cfg)
+
+
+@dataclass(frozen=True)
+class RoundConfig:
+    """One TER-DAgger round: corrections -> residual samples -> residual training -> evaluation."""
+
+    task: str
+    policy: str
+    out: str
+    corrections: int = 50
+    profile: str = "cpu"
+    threshold: float | None = None
+    n_points: int = 20
+    regions: tuple[str, ...] = REGIONS
+    residual_epochs: int | None = None
+    residual_overrides: dict | None = None
+    eval_episodes: int = 50
+    eval_max_steps: int | None = None
+    workers: int = 1
+    human: HumanModel = field(default_factory=HumanModel)
+
+
+def run_round(cfg: RoundConfig, console=None) -> dict:
+    """Run (or resume) one round; returns and writes ``out/round.json``."""
+    import time
+
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from terdagger.experiments.evaluate import evaluate_policy
+
+    console = console or Console()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    times: dict[str, float] = {}
+    t0 = time.perf_counter()
+    with Progress(console=console) as prog:
+        corr_path = out / "corrections.zarr"
+        bar = prog.add_task(f"corrections {cfg.task}", total=cfg.corrections)
+        existing = len(EpisodeStore.open(corr_path)) if corr_path.exists() else 0
+        prog.update(bar, completed=existing)
+        collect_corrections(CollectConfig(cfg.task, cfg.policy, str(corr_path), cfg.corrections, "force", cfg.threshold,
+                                          human=cfg.human), progress=lambda: prog.advance(bar))
+    times["corrections_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    tag = f"n{cfg.n_points}_" + "-".join(cfg.regions)
+    res_store = out / f"residual_{tag}.zarr"
+    if not (res_store.exists() and len(EpisodeStore.open(res_store)) == cfg.corrections):
+        build_residual_store(corr_path, res_store, cfg.n_points, cfg.regions)
+    times["residual_data_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res_ckpt = train_or_resume(cfg.profile, "residual", [str(res_store)], out / f"residual_{tag}",
+                               epochs=cfg.residual_epochs, overrides=cfg.residual_overrides)
+    times["residual_train_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    with Progress(console=console) as prog:
+        bar = prog.add_task(f"evaluate base + residual ({cfg.task})", total=cfg.eval_episodes)
+        ev = evaluate_policy(cfg.task, cfg.policy, res_ckpt, cfg.eval_episodes, workers=cfg.workers,
+                             progress=lambda: prog.advance(bar), max_steps=cfg.eval_max_steps)
+    times["eval_s"] = time.perf_counter() - t0
+    summary = {"task": cfg.task, "policy": cfg.policy, "residual": str(res_ckpt), "n_points": cfg.n_points,
+               "regions": list(cfg.regions), "success_rate": ev.rate, "ci95": list(ev.ci95),
+               "interventions": rollout_stats(corr_path), "eval": ev.to_json(), "stage_seconds": times}
+    (out / f"round_{tag}.json").write_text(json.dumps(summary, indent=1))
+    lo, hi = ev.ci95
+    console.print(f"TER-DAgger {cfg.task}: base + residual success {100 * ev.rate:.0f} % "
+                  f"[{100 * lo:.0f}, {100 * hi:.0f}] over {cfg.eval_episodes} trials; interventions "
+                  f"{summary['interventions']}")
+    return summary

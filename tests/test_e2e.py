@@ -1,0 +1,51 @@
+"""The whole loop through the CLI on a tiny configuration: demonstrations -> base policy -> detector
+evaluation -> a TER-DAgger round (corrections, residual data, residual training) -> evaluation."""
+
+import json
+import subprocess
+import sys
+
+from terdagger.data import EpisodeStore
+
+CLI = [sys.executable, "-m", "terdagger.cli"]
+TINY = ["--set", "image_hw=48,64", "--set", "cnn_channels=8,8,8", "--set", "d_model=32", "--set", "n_heads=2",
+        "--set", "dim_feedforward=32"]
+TINY_CHUNK = TINY + ["--set", "chunk_size=10", "--set", "n_encoder_layers=1", "--set", "n_decoder_layers=1",
+                     "--set", "n_vae_encoder_layers=1", "--set", "latent_dim=4"]
+
+
+def run(*args):
+    res = subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, f"{args}\nstdout:\n{res.stdout[-3000:]}\nstderr:\n{res.stderr[-3000:]}"
+    return res
+
+
+def test_tiny_loop_end_to_end(tmp_path):
+    demos = tmp_path / "demos.zarr"
+    run("collect", "--task", "usb", "--episodes", "2", "--out", str(demos), "--image-size", "48x64")
+    run("train", "--policy", "base", "--data", str(demos), "--out", str(tmp_path / "base"), "--epochs", "1",
+        "--val-frac", "0", "--no-progress", "--threads", "1", *TINY_CHUNK)
+    ckpt = tmp_path / "base" / "last.pt"
+    assert ckpt.exists()
+    res = run("detect-eval", "--task", "usb", "--policy", str(ckpt), "--episodes", "2", "--max-steps", "25",
+              "--out", str(tmp_path / "det"), "--stride", "5")
+    det = json.loads((tmp_path / "det" / "detection_usb.json").read_text())
+    assert len(det["episodes"]) == 2 and (tmp_path / "det" / "detection_usb.png").exists()
+    # an untrained policy fails everything: the tables say so instead of inventing thresholds
+    assert "all episodes failed" in det["summary"]["note"]
+    run("dagger", "--task", "usb", "--policy", str(ckpt), "--out", str(tmp_path / "round"), "--corrections", "1",
+        "--threshold", "-1", "--residual-epochs", "1", "--eval-episodes", "1", "--eval-max-steps", "15", *TINY)
+    corr = EpisodeStore.open(tmp_path / "round" / "corrections.zarr")
+    assert len(corr) == 1
+    ep, meta = corr.get_episode(0), corr.episode_meta(0)
+    assert meta["alarm_step"] == 1 and ep["intervention"][meta["n_rollout"]:].all()
+    res_store = EpisodeStore.open(next((tmp_path / "round").glob("residual_*.zarr")))
+    assert len(res_store) == 1 and set(res_store.get_episode(0)["phase"]) >= {2}  # human-region samples
+    summary = json.loads(next((tmp_path / "round").glob("round_*.json")).read_text())
+    assert summary["interventions"]["interventions"] == 1 and summary["eval"]["seeds"] == [100_000]
+    assert 0.0 <= summary["success_rate"] <= 1.0
+    # a second run resumes: nothing is collected or trained again
+    res = run("dagger", "--task", "usb", "--policy", str(ckpt), "--out", str(tmp_path / "round"), "--corrections", "1",
+              "--threshold", "-1", "--residual-epochs", "1", "--eval-episodes", "1", "--eval-max-steps", "15", *TINY)
+    assert len(EpisodeStore.open(tmp_path / "round" / "corrections.zarr")) == 1
+    assert json.loads(next((tmp_path / "round").glob("round_*.json")).read_text())["interventions"]["rollouts"] == 1
