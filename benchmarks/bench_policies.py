@@ -116,6 +116,13 @@ def measure_one(profile: str, policy_type: str, hw: tuple[int, int], train_reps:
         def infer():
             pol.predict_chunk(obs)
     infer_t = _timed(infer, infer_reps, warmup=max(1, min(2, warmup + 1)))
+    big_t = None
+    if tuple(hw) != (480, 640):  # camera frames at the paper's 480x640, resized by the policy
+        small = dict(obs)
+        obs.update(front=rng.integers(0, 256, (480, 640, 3), dtype=np.uint8),
+                   wrist=rng.integers(0, 256, (480, 640, 3), dtype=np.uint8))
+        big_t = _timed(infer, infer_reps, warmup=1)
+        obs.update(small)
     out = {
         "profile": profile, "policy": policy_type, "image_hw": list(hw), "device": str(dev),
         "threads": torch.get_num_threads(), "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
@@ -123,6 +130,7 @@ def measure_one(profile: str, policy_type: str, hw: tuple[int, int], train_reps:
         "train_cpu_s_per_batch8": train_t["cpu"], "train_samples_per_s": b / train_t["median"],
         "infer_ms": infer_t["median"] * 1e3, "infer_ms_min": infer_t["min"] * 1e3,
         "infer_cpu_ms": infer_t["cpu"] * 1e3,
+        "infer_ms_from_480x640_frames": big_t["median"] * 1e3 if big_t else None,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "rss_after_imports_mb": rss_before,
     }
@@ -154,6 +162,10 @@ def main() -> None:
     p.add_argument("--loader", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.loader:
+        if args.threads:
+            import torch
+
+            torch.set_num_threads(args.threads)
         print(json.dumps(measure_loader((120, 160), 6)))
         return
     if args.one:
@@ -183,7 +195,7 @@ def main() -> None:
             file=sys.stderr, flush=True)
 
     cpu = results.get("cpu_120x160", {})
-    loader = _subprocess(["--loader"])
+    loader = _subprocess(["--loader", "--threads", str(args.threads)])
     summary: dict = {
         "machine": {"cpus": os.cpu_count(), "load_avg_1min": os.getloadavg()[0]},
         "threads": args.threads or "torch default",
@@ -193,6 +205,8 @@ def main() -> None:
         "base_train_cpu_s_per_batch8": cpu.get("base", {}).get("train_cpu_s_per_batch8"),
         "residual_infer_cpu_ms": cpu.get("residual", {}).get("infer_cpu_ms"),
         "base_infer_cpu_ms": cpu.get("base", {}).get("infer_cpu_ms"),
+        "residual_infer_ms_from_480x640_frames": cpu.get("residual", {}).get("infer_ms_from_480x640_frames"),
+        "base_infer_ms_from_480x640_frames": cpu.get("base", {}).get("infer_ms_from_480x640_frames"),
         **loader,
         "train_samples_per_s": {k: {pol: r.get("train_samples_per_s") for pol, r in v.items()} for k, v in results.items()},
         "peak_rss_mb": {k: {pol: r.get("peak_rss_mb") for pol, r in v.items()} for k, v in results.items()},

@@ -213,3 +213,18 @@ def test_cpu_profile_base_learns_synthetic_task(tmp_path):
     first, last = rows[0], rows[-1]
     assert float(last["val_action_l1_prior"]) < float(first["val_action_l1_prior"]) / 2
     assert float(last["val_wrench_l1"]) < float(first["val_wrench_l1"]) / 2
+
+
+def test_cli_main_trains_and_reports_usage_errors(data, tmp_path, capsys):
+    from terdagger.training.cli import main
+
+    sets = [x for k, v in TINY_CHUNK.items() for x in ("--set", f"{k}={v}")]
+    argv = ["train", "--policy", "base", "--data", data["chunk"], "--out", str(tmp_path / "cli"), "--epochs", "1",
+            "--no-progress", "--threads", "1", *sets]
+    assert main(argv) == 0
+    assert "last checkpoint" in capsys.readouterr().out and (tmp_path / "cli" / "last.pt").is_file()
+    with pytest.raises(SystemExit) as exc:
+        main(argv)  # the run exists and --resume is not given
+    assert exc.value.code == 2 and "--resume" in capsys.readouterr().err
+    assert main([*argv[:8], "2", "--no-progress", "--threads", "1", "--resume"]) == 0  # architecture from last.pt
+    assert load_policy(tmp_path / "cli" / "last.pt").meta["epoch"] == 2
