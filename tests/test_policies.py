@@ -352,6 +352,24 @@ def test_quaternion_sign_does_not_change_statistics():
     assert a["ee_pose_std"][4] < 0.01  # not inflated by sign flips
 
 
+def test_user_supplied_resnet18_weights_load(tmp_path):
+    import torchvision
+
+    from terdagger.policies.backbones import ResNet18Trunk, SmallCNN, load_resnet18_weights
+
+    net = torchvision.models.resnet18(weights=None)
+    torch.save(net.state_dict(), tmp_path / "r18.pth")  # torchvision format, with fc.*
+    trunk = ResNet18Trunk()
+    load_resnet18_weights(trunk, tmp_path / "r18.pth")
+    torch.testing.assert_close(trunk.body[0].weight, net.conv1.weight)
+    torch.testing.assert_close(trunk.body[7][1].conv2.weight, net.layer4[1].conv2.weight)
+    torch.testing.assert_close(trunk.body[1].running_var, net.bn1.running_var)
+    with pytest.raises(TypeError, match="resnet18"):
+        load_resnet18_weights(SmallCNN((8,)), tmp_path / "r18.pth")
+    torch.save({"conv9.weight": torch.zeros(1)}, tmp_path / "bad.pth")
+    with pytest.raises(ValueError, match="unexpected key"):
+        load_resnet18_weights(trunk, tmp_path / "bad.pth")
+
 @pytest.mark.slow
 @pytest.mark.parametrize("policy_type", POLICY_TYPES)
 def test_paper_profile_runs_at_480x640(policy_type):

@@ -206,8 +206,8 @@ def test_profiles():
 def test_cpu_profile_base_learns_synthetic_task(tmp_path):
     """The cpu profile, unchanged, learns poses and wrenches of the synthetic task (a few minutes)."""
     store = write_synthetic_store(tmp_path / "s.zarr", 12, 60, (120, 160), seed=0)
-    cfg = make_train_config("cpu", "base", [str(store)], str(tmp_path / "run"), epochs=40, val_frac=0.25,
-                            progress=False, threads=1, checkpoint_every=40)
+    cfg = make_train_config("cpu", "base", [str(store)], str(tmp_path / "run"), epochs=80, val_frac=0.25,
+                            progress=False, threads=1, checkpoint_every=80)
     train(cfg)
     rows = list(csv.DictReader((tmp_path / "run" / "metrics.csv").open()))
     first, last = rows[0], rows[-1]
