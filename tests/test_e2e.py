@@ -49,3 +49,28 @@ def test_tiny_loop_end_to_end(tmp_path):
               "--threshold", "-1", "--residual-epochs", "1", "--eval-episodes", "1", "--eval-max-steps", "15", *TINY)
     assert len(EpisodeStore.open(tmp_path / "round" / "corrections.zarr")) == 1
     assert json.loads(next((tmp_path / "round").glob("round_*.json")).read_text())["interventions"]["rollouts"] == 1
+
+
+def test_reproduce_tiny_end_to_end(tmp_path):
+    tiny = [f"{k}.{x}" for k in ("act", "filic", "base") for x in (a for a in TINY_CHUNK if a != "--set")]
+    tiny += [f"residual.{x}" for x in (a for a in TINY if a != "--set")]
+    sets = [v for t in tiny for v in ("--set", t)]
+    args = ["reproduce", "--tasks", "usb", "--ablation-tasks", "--demos", "2", "--corrections", "1", "--trials", "1",
+            "--detect-episodes", "2", "--work", str(tmp_path / "work"), "--results", str(tmp_path / "res"),
+            "--image-size", "48x64", "--max-steps", "12", *sets]
+    for kind in ("act", "filic", "base", "residual", "finetune"):
+        args += ["--epochs", f"{kind}=1"]
+    run(*args)
+    summary = json.loads((tmp_path / "res" / "cpu" / "summary.json").read_text())
+    assert set(summary["table1"]["usb"]) == {"ACT", "FILIC", "HG-DAgger", "Retrain", "Finetune", "TER-DAgger"}
+    assert all(0.0 <= v <= 1.0 for v in summary["table1"]["usb"].values())
+    assert summary["interventions"]["usb"]["TER-DAgger"]["interventions"] >= 1
+    assert "usb/eval/TER-DAgger" in summary["stage_seconds"]
+    report = (tmp_path / "res" / "cpu" / "report.md").read_text()
+    assert "Table 1" in report and (tmp_path / "res" / "cpu" / "table1.png").exists()
+    assert list((tmp_path / "res" / "cpu" / "videos").glob("usb_TER-DAgger_*.mp4"))
+    # a rerun finds every stage done
+    t = summary["stage_seconds"]
+    run(*args)
+    again = json.loads((tmp_path / "res" / "cpu" / "summary.json").read_text())
+    assert again["stage_seconds"] == t

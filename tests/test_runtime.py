@@ -143,3 +143,15 @@ def test_summarise_known_answer(tmp_path):
 def test_summarise_all_success_has_a_clear_note():
     s = summarise("usb", [_episode(True, 1.0, seed=i) for i in range(3)])
     assert "all episodes succeeded" in s["note"] and not s["detectors"]
+
+
+@pytest.mark.slow  # Ray's worker start-up (torch import in each worker) takes minutes on a loaded 2-core machine
+def test_ray_backend_matches_processes(tmp_path):
+    pytest.importorskip("ray")
+    _, path = tiny_base(tmp_path, "act")
+    a = evaluate_policy("usb", path, episodes=2, max_steps=4, backend="ray", workers=2)
+    b = evaluate_policy("usb", path, episodes=2, max_steps=4)
+    assert a.seeds == b.seeds and a.terminations == b.terminations and a.steps == b.steps
+    import ray
+
+    ray.shutdown()

@@ -99,6 +99,24 @@ def _cmd_dagger(args) -> int:
     return 0
 
 
+def _cmd_reproduce(args) -> int:
+    from terdagger.experiments.reproduce import ReproduceConfig, reproduce
+
+    _task_list(list(args.tasks) + list(args.ablation_tasks))
+    epochs = {k: int(v) for k, v in (args.epochs or [])}
+    overrides: dict = {}
+    for key, value in args.overrides or []:
+        kind, _, field = key.partition(".")
+        if not field:
+            raise ValueError(f"--set needs TYPE.KEY=VALUE (TYPE in act, filic, base, residual), got {key!r}")
+        overrides.setdefault(kind, {})[field] = value
+    reproduce(ReproduceConfig(tuple(args.tasks), args.profile, str(args.work), str(args.results), args.demos,
+                              args.corrections, args.trials, args.detect_episodes, tuple(args.ablation_tasks),
+                              workers=args.workers, backend=args.backend, image_hw=args.image_size, epochs=epochs,
+                              overrides=overrides, max_steps=args.max_steps, videos=not args.no_videos))
+    return 0
+
+
 def _cmd_tasks(args) -> int:
     from rich.console import Console
     from rich.table import Table
@@ -202,6 +220,32 @@ def build_parser() -> argparse.ArgumentParser:
     dg.add_argument("--eval-max-steps", type=int, default=None, help="cap evaluation episodes (tests)")
     dg.add_argument("--workers", type=int, default=1)
     dg.set_defaults(func=_cmd_dagger)
+
+    rp = sub.add_parser("reproduce", help="the paper's simulation experiments end to end (resumable)",
+                        description="Demonstrations, ACT / FILIC / base training, detector evaluation, TER-DAgger "
+                                    "corrections and residuals (with the Table 5 / 6 ablations on the ablation "
+                                    "tasks), HG-DAgger, Retrain, Finetune, evaluation of every method, videos, "
+                                    "and a report with summary.json under RESULTS/PROFILE. Rerun to continue.")
+    rp.add_argument("--tasks", nargs="+", default=["usb", "two_pin"])
+    rp.add_argument("--profile", choices=["cpu", "paper"], default="cpu")
+    rp.add_argument("--work", type=Path, default=Path("runs"), help="checkpoints and stores (large)")
+    rp.add_argument("--results", type=Path, default=Path("results"), help="report, JSON, figures")
+    rp.add_argument("--demos", type=int, default=100)
+    rp.add_argument("--corrections", type=int, default=50)
+    rp.add_argument("--trials", type=int, default=50)
+    rp.add_argument("--detect-episodes", type=int, default=50)
+    rp.add_argument("--ablation-tasks", nargs="*", default=["two_pin"], help="tasks with Tables 5 and 6")
+    rp.add_argument("--workers", type=int, default=1, help="parallel rollout workers")
+    rp.add_argument("--backend", choices=["process", "ray"], default="process",
+                    help="process: worker processes here; ray: a Ray cluster (RAY_ADDRESS) or a local one")
+    rp.add_argument("--image-size", type=_image_size, default=None)
+    rp.add_argument("--epochs", action="append", type=_key_value, default=None, metavar="KIND=N",
+                    help="override epochs of act, filic, base, residual or finetune (e.g. base=300)")
+    rp.add_argument("--set", dest="overrides", action="append", type=_key_value, default=None,
+                    metavar="TYPE.KEY=VALUE", help="override a policy config field, e.g. base.d_model=128")
+    rp.add_argument("--max-steps", type=int, default=None, help="cap evaluation rollouts (tests)")
+    rp.add_argument("--no-videos", action="store_true")
+    rp.set_defaults(func=_cmd_reproduce)
 
     t = sub.add_parser("tasks", help="list the registered tasks")
     t.set_defaults(func=_cmd_tasks)

@@ -277,22 +277,28 @@ def region_subsets() -> list[tuple[str, ...]]:
 def train_or_resume(profile: str, policy_type: str, data: list[str], out: str | Path, *, init: str | None = None,
                     epochs: int | None = None, overrides: dict | None = None, threads: int = 0,
                     progress: bool = True, seed: int = 0) -> Path:
-    """Train into ``out``; continue an interrupted run; skip a finished one. Returns ``out/last.pt``."""
+    """Train into ``out``; continue an interrupted run (with the architecture saved in its checkpoint);
+    skip a finished one. Returns ``out/last.pt``."""
     from terdagger.policies import read_checkpoint
+    from terdagger.policies.checkpoint import checkpoint_config
     from terdagger.training.config import make_train_config
     from terdagger.training.loop import train
 
     out = Path(out)
     last = out / "last.pt"
-    cfg = make_train_config(profile, policy_type, data, str(out), epochs=epochs, init=init, overrides=overrides,
-                            threads=threads, progress=progress, seed=seed)
     if last.is_file():
         ckpt = read_checkpoint(last)
+        cfg = make_train_config(profile, policy_type, data, str(out), epochs=epochs, init=init, threads=threads,
+                                progress=progress, seed=seed, policy=checkpoint_config(ckpt, last))
         if int(ckpt.get("train_state", {}).get("epoch", 0)) >= cfg.epochs:
             return last
         from dataclasses import replace
 
-        cfg = replace(cfg, resume=True, init=None)
+        return train(replace(cfg, resume=True, init=None))
+    policy = checkpoint_config(read_checkpoint(init), init) if init else None  # fine-tune: the init's architecture
+    cfg = make_train_config(profile, policy_type, data, str(out), epochs=epochs, init=init,
+                            overrides=None if init else overrides, threads=threads, progress=progress, seed=seed,
+                            policy=policy)
     return train(cfg)
 
 

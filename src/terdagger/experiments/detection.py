@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import json
 import os
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 from terdagger.detect import choose_threshold, evaluate_detectors, kl_to_standard_normal
 from terdagger.experiments.evaluate import EVAL_SEED0, make_env_for, make_runner
+from terdagger.experiments.parallel import parallel_map
 
 DETECTOR_NAMES = ("kl", "recon", "position", "force")
 
@@ -69,20 +69,14 @@ def _det_trial(args) -> dict:
 
 
 def run_detection_episodes(task: str, policy: str | Path, episodes: int, seed0: int = EVAL_SEED0, stride: int = 5,
-                           workers: int = 1, threads: int = 1, progress=None, max_steps: int | None = None) -> list[dict]:
+                           workers: int = 1, threads: int = 1, progress=None, max_steps: int | None = None,
+                           backend: str = "process") -> list[dict]:
     jobs = [(task, str(policy), seed0 + i, stride, threads, max_steps) for i in range(episodes)]
     out = []
-    if workers <= 1:
-        for j in jobs:
-            out.append(_det_trial(j))
-            if progress:
-                progress()
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for res in pool.map(_det_trial, jobs):
-                out.append(res)
-                if progress:
-                    progress()
+    for res in parallel_map(_det_trial, jobs, workers, backend):
+        out.append(res)
+        if progress:
+            progress()
     return out
 
 
@@ -193,7 +187,8 @@ def load_threshold(policy_path: str | Path, task: str, detector: str = "force") 
 
 
 def detect_eval(task: str, policy: str | Path, episodes: int, out: Path, seed0: int = EVAL_SEED0, stride: int = 5,
-                workers: int = 1, threads: int = 1, console=None, max_steps: int | None = None) -> dict:
+                workers: int = 1, threads: int = 1, console=None, max_steps: int | None = None,
+                backend: str = "process") -> dict:
     from rich.console import Console
     from rich.progress import Progress
 
@@ -203,7 +198,7 @@ def detect_eval(task: str, policy: str | Path, episodes: int, out: Path, seed0: 
     with Progress(console=console) as prog:
         bar = prog.add_task(f"detect-eval {task}", total=episodes)
         eps = run_detection_episodes(task, policy, episodes, seed0, stride, workers, threads,
-                                     lambda: prog.advance(bar), max_steps)
+                                     lambda: prog.advance(bar), max_steps, backend)
     summary = summarise(task, eps)
     (out / f"detection_{task}.json").write_text(json.dumps({"summary": summary, "episodes": eps}))
     (out / f"detection_{task}.md").write_text(markdown(summary))

@@ -6,12 +6,12 @@ recorded with (those start at 0).
 
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from terdagger.experiments.parallel import parallel_map
 from terdagger.experiments.stats import wilson_interval
 
 EVAL_SEED0 = 100_000
@@ -84,27 +84,17 @@ def _trial(args) -> tuple[int, bool, str, int, int]:
 
 def evaluate_policy(task: str, policy: str | Path, residual: str | Path | None = None, episodes: int = 50,
                     seed0: int = EVAL_SEED0, workers: int = 1, threads: int = 1, progress=None,
-                    max_steps: int | None = None) -> EvalResult:
+                    max_steps: int | None = None, backend: str = "process") -> EvalResult:
     """Roll out ``policy`` (+ ``residual``) on ``episodes`` seeds ``seed0, seed0 + 1, ...``."""
     jobs = [(task, str(policy), str(residual) if residual else None, seed0 + i, threads, max_steps)
             for i in range(episodes)]
     res = EvalResult(task, str(policy), str(residual) if residual else None, [], [], [], [])
-    if workers <= 1:
-        it = map(_trial, jobs)
-        pool = None
-    else:
-        pool = ProcessPoolExecutor(max_workers=workers)
-        it = pool.map(_trial, jobs)
-    try:
-        for seed, ok, term, steps, clips in it:
-            res.seeds.append(seed)
-            res.success.append(ok)
-            res.terminations.append(term)
-            res.steps.append(steps)
-            res.residual_clips += clips
-            if progress is not None:
-                progress()
-    finally:
-        if pool is not None:
-            pool.shutdown()
+    for seed, ok, term, steps, clips in parallel_map(_trial, jobs, workers, backend):
+        res.seeds.append(seed)
+        res.success.append(ok)
+        res.terminations.append(term)
+        res.steps.append(steps)
+        res.residual_clips += clips
+        if progress is not None:
+            progress()
     return res

@@ -1,0 +1,288 @@
+"""``terdagger reproduce``: the paper's simulation experiments, end to end, resumable stage by stage.
+
+Per task: demonstrations -> ACT / FILIC / base policies -> detector evaluation (thresholds) -> TER-DAgger
+corrections -> residual policies (Table 1; Tables 5 and 6 on the ablation tasks) -> HG-DAgger (oracle takeovers,
+fine-tuned base) -> Retrain / Finetune (on X_correct) -> evaluation of every method -> videos -> report.
+
+Every stage is recorded in ``<work>/stages.json`` when it finishes (with its wall time); a rerun skips
+finished stages, and training / collection stages resume from their own checkpoints and stores.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from terdagger.experiments.dagger import (
+    CollectConfig,
+    build_corrected_store,
+    build_residual_store,
+    build_takeover_store,
+    collect_corrections,
+    region_subsets,
+    rollout_stats,
+    train_or_resume,
+)
+
+METHODS = ("ACT", "FILIC", "HG-DAgger", "Retrain", "Finetune", "TER-DAgger")
+SUBSET_NAMES = {
+    ("pre", "transition"): "Transition",
+    ("pre", "human"): "Demonstration",
+    ("pre", "post"): "Post-editing",
+    ("pre", "transition", "human"): "Transition + Demonstration",
+    ("pre", "transition", "post"): "Transition + Post-editing",
+    ("pre", "human", "post"): "Demonstration + Post-editing",
+    ("pre", "transition", "human", "post"): "TER-DAgger",
+}
+PAPER = {
+    "table1": {"usb": {"ACT": 0.26, "FILIC": 0.20, "HG-DAgger": 0.50, "Retrain": 0.48, "Finetune": 0.68, "TER-DAgger": 0.90},
+               "two_pin": {"ACT": 0.22, "FILIC": 0.30, "HG-DAgger": 0.44, "Retrain": 0.56, "Finetune": 0.54,
+                           "TER-DAgger": 0.96}},
+    "table4": {"usb": {"ACT": 0.26, "Base": 0.34}, "two_pin": {"ACT": 0.22, "Base": 0.28}},
+    "table5": {"two_pin": {"Base Policy": 0.28, "Transition": 0.32, "Demonstration": 0.34, "Post-editing": 0.66,
+                           "Transition + Demonstration": 0.42, "Transition + Post-editing": 0.56,
+                           "Demonstration + Post-editing": 0.92, "TER-DAgger": 0.96}},
+    "table6": {"two_pin": {10: 0.94, 20: 0.96, 30: 0.88, 40: 0.80}},
+}
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    tasks: tuple[str, ...] = ("usb", "two_pin")
+    profile: str = "cpu"
+    work: str = "runs"  # checkpoints, stores (ignored by git)
+    results: str = "results"  # report, JSON, figures
+    demos: int = 100
+    corrections: int = 50
+    trials: int = 50
+    detect_episodes: int = 50
+    ablation_tasks: tuple[str, ...] = ("two_pin",)
+    n_points: tuple[int, ...] = (10, 20, 30, 40)
+    workers: int = 1
+    backend: str = "process"
+    image_hw: tuple[int, int] | None = None  # None: the profile's
+    epochs: dict = field(default_factory=dict)  # e.g. {"base": 1, "finetune": 1, "residual": 1} for tests
+    overrides: dict = field(default_factory=dict)  # per policy type, e.g. {"base": {"d_model": "32"}}
+    max_steps: int | None = None  # cap rollouts (tests)
+    videos: bool = True
+
+
+class Ledger:
+    """``stages.json``: finished stages, their outputs and wall times (written atomically)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.data = json.loads(path.read_text()) if path.exists() else {}
+
+    def run(self, name: str, fn):
+        if name in self.data:
+            return self.data[name]["output"]
+        t0 = time.perf_counter()
+        out = fn()
+        self.data[name] = {"output": out, "seconds": time.perf_counter() - t0}
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.data, indent=1, default=str))
+        os.replace(tmp, self.path)
+        return out
+
+    def seconds(self) -> dict[str, float]:
+        return {k: v["seconds"] for k, v in self.data.items()}
+
+
+def _subset_tag(regions) -> str:
+    return "-".join(r for r in regions)
+
+
+def reproduce(cfg: ReproduceConfig, console=None) -> dict:
+    from rich.console import Console
+
+    from terdagger.collect import collect
+    from terdagger.experiments.detection import detect_eval
+    from terdagger.experiments.evaluate import evaluate_policy
+    from terdagger.training.profiles import policy_config
+
+    console = console or Console()
+    work = Path(cfg.work) / cfg.profile
+    res_dir = Path(cfg.results) / cfg.profile
+    work.mkdir(parents=True, exist_ok=True)
+    res_dir.mkdir(parents=True, exist_ok=True)
+    ledger = Ledger(work / "stages.json")
+    hw = cfg.image_hw or tuple(policy_config(cfg.profile, "base").image_hw)
+    ep = cfg.epochs
+    ov = cfg.overrides
+
+    def train(kind, data, out, init=None, finetune=False):
+        epochs = ep.get("finetune" if finetune else kind)
+        return str(train_or_resume(cfg.profile, kind, [str(d) for d in data], out, init=init, epochs=epochs,
+                                   overrides=ov.get(kind), progress=False))
+
+    def evaluate(task, policy, residual=None):
+        r = evaluate_policy(task, policy, residual, cfg.trials, workers=cfg.workers, backend=cfg.backend,
+                            max_steps=cfg.max_steps)
+        return r.to_json()
+
+    summary: dict = {"profile": cfg.profile, "table1": {}, "table4": {}, "table5": {}, "table6": {}, "detection": {},
+                     "interventions": {}, "paper": PAPER}
+    for task in cfg.tasks:
+        T = work / task
+        console.rule(f"{task}")
+        demos = ledger.run(f"{task}/demos", lambda: str(collect(task, cfg.demos, T / "demos.zarr", "base", hw).path))
+        ckpt = {k: ledger.run(f"{task}/train/{k}", lambda k=k: train(k, [demos], T / k)) for k in ("act", "filic", "base")}
+        det = ledger.run(f"{task}/detect", lambda: detect_eval(task, ckpt["base"], cfg.detect_episodes, res_dir / "detection",
+                                                               workers=cfg.workers, console=console,
+                                                               max_steps=cfg.max_steps, backend=cfg.backend))
+        summary["detection"][task] = {d: {"precision": v["precision"], "recall": v["recall"], "threshold": v["threshold"]}
+                                      for d, v in det.get("detectors", {}).items()}
+        threshold = det.get("detectors", {}).get("force", {}).get("threshold")
+        if threshold is None:
+            threshold = _fallback_threshold(res_dir / "detection" / f"detection_{task}.json")
+            summary["detection"][task]["note"] = f"{det.get('note')}; DAgger threshold fell back to {threshold:.3g}"
+        corr = ledger.run(f"{task}/ter/corrections", lambda: str(collect_corrections(CollectConfig(
+            task, ckpt["base"], str(T / "ter" / "corrections.zarr"), cfg.corrections, "force", threshold)).path))
+        variants = [(tuple(("pre", "transition", "human", "post")), 20)]
+        if task in cfg.ablation_tasks:
+            variants += [(s, 20) for s in region_subsets() if s != ("pre",) and len(s) < 4]
+            variants += [(("pre", "transition", "human", "post"), n) for n in cfg.n_points if n != 20]
+        residuals = {}
+        for regions, n in variants:
+            tag = f"n{n}_{_subset_tag(regions)}"
+            store = ledger.run(f"{task}/ter/data/{tag}", lambda r=regions, n=n, tag=tag: str(
+                build_residual_store(corr, T / "ter" / f"residual_{tag}.zarr", n, r).path))
+            residuals[(regions, n)] = ledger.run(f"{task}/ter/train/{tag}",
+                                                 lambda s=store, tag=tag: train("residual", [s], T / "ter" / tag))
+        hg_corr = ledger.run(f"{task}/hg/corrections", lambda: str(collect_corrections(CollectConfig(
+            task, ckpt["base"], str(T / "hg" / "corrections.zarr"), cfg.corrections, "oracle")).path))
+        takeover = ledger.run(f"{task}/hg/data", lambda: str(build_takeover_store(hg_corr, T / "hg" / "takeover.zarr").path))
+        hg = ledger.run(f"{task}/hg/train", lambda: train("base", [takeover], T / "hg" / "base", init=ckpt["base"],
+                                                          finetune=True))
+        corrected = ledger.run(f"{task}/xcorrect/data", lambda: str(build_corrected_store(corr, T / "xcorrect.zarr", 20).path))
+        retrain = ledger.run(f"{task}/retrain/train", lambda: train("base", [demos, corrected], T / "retrain"))
+        finetune = ledger.run(f"{task}/finetune/train", lambda: train("base", [corrected], T / "finetune",
+                                                                      init=ckpt["base"], finetune=True))
+        full = residuals[(("pre", "transition", "human", "post"), 20)]
+        runs = {"ACT": (ckpt["act"], None), "FILIC": (ckpt["filic"], None), "Base": (ckpt["base"], None),
+                "HG-DAgger": (hg, None), "Retrain": (retrain, None), "Finetune": (finetune, None),
+                "TER-DAgger": (ckpt["base"], full)}
+        for (regions, n), path in residuals.items():
+            if (regions, n) != (("pre", "transition", "human", "post"), 20):
+                runs[f"TER[{_subset_tag(regions)},N={n}]"] = (ckpt["base"], path)
+        evals = {m: ledger.run(f"{task}/eval/{m}", lambda p=p: evaluate(task, *p)) for m, p in runs.items()}
+        summary["table1"][task] = {m: evals[m]["rate"] for m in METHODS}
+        summary["table4"][task] = {"ACT": evals["ACT"]["rate"], "Base": evals["Base"]["rate"]}
+        if task in cfg.ablation_tasks:
+            t5 = {"Base Policy": evals["Base"]["rate"]}
+            for (regions, n) in residuals:
+                if n == 20:
+                    name = SUBSET_NAMES[regions]
+                    t5[name] = evals["TER-DAgger" if len(regions) == 4 else f"TER[{_subset_tag(regions)},N=20]"]["rate"]
+            summary["table5"][task] = t5
+            summary["table6"][task] = {n: evals["TER-DAgger" if n == 20 else f"TER[pre-transition-human-post,N={n}]"]["rate"]
+                                       for n in cfg.n_points}
+        summary["interventions"][task] = {"TER-DAgger": rollout_stats(corr), "HG-DAgger": rollout_stats(hg_corr)}
+        summary.setdefault("ci95", {})[task] = {m: evals[m]["ci95"] for m in evals}
+        summary.setdefault("seeds", {})[task] = {m: [evals[m]["seeds"][0], evals[m]["seeds"][-1]] for m in evals}
+        if cfg.videos:
+            ledger.run(f"{task}/videos", lambda: _videos(task, runs, evals, res_dir / "videos", cfg.max_steps))
+    summary["stage_seconds"] = ledger.seconds()
+    (res_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+    plot_table1(summary, res_dir / "table1.png")
+    (res_dir / "report.md").write_text(report_markdown(summary, res_dir))
+    console.print(f"report: {res_dir / 'report.md'}")
+    return summary
+
+
+def _fallback_threshold(detection_json: Path) -> float:
+    """No failure or no success among the detector-evaluation episodes: alarm above anything seen in them."""
+    data = json.loads(detection_json.read_text())
+    return float(max(max(e["traces"]["force"]) for e in data["episodes"]))
+
+
+def _videos(task, runs, evals, out: Path, max_steps) -> dict:
+    """One success and one failure per method, re-run from their evaluation seeds with images."""
+    from terdagger.experiments.evaluate import make_env_for, make_runner
+    from terdagger.runtime import run_policy
+    from terdagger.video import write_video
+
+    written = {}
+    for m in METHODS:
+        pol, res = runs[m]
+        e = evals[m]
+        runner = make_runner(pol, res)
+        env = make_env_for(task, runner)
+        for label, want in (("success", True), ("failure", False)):
+            seeds = [s for s, ok in zip(e["seeds"], e["success"]) if ok == want]
+            if not seeds:
+                continue
+            r = run_policy(env, runner, seeds[0], record_images=True, max_steps=max_steps)
+            frames = list(np.concatenate([r.arrays["front"], r.arrays["wrist"]], axis=2))
+            written[f"{m}/{label}"] = str(write_video(out / f"{task}_{m}_{label}.mp4", frames))
+    return written
+
+
+def plot_table1(summary: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(summary["table1"])
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    w = 0.8 / max(1, len(tasks))
+    x = np.arange(len(METHODS))
+    for i, t in enumerate(tasks):
+        rates = np.array([summary["table1"][t][m] for m in METHODS])
+        ci = np.array([summary["ci95"][t][m] for m in METHODS])
+        ax.bar(x + i * w, 100 * rates, w, label=f"{t} (ours)", yerr=[100 * (rates - ci[:, 0]), 100 * (ci[:, 1] - rates)],
+               capsize=2)
+        paper = summary["paper"]["table1"].get(t)
+        if paper:
+            ax.scatter(x + i * w, [100 * paper[m] for m in METHODS], color="k", marker="_", s=120, zorder=3,
+                       label="paper" if i == 0 else None)
+    ax.set_xticks(x + w * (len(tasks) - 1) / 2, METHODS, fontsize=8)
+    ax.set_ylabel("success [%]")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=7)
+    ax.set_title(f"Table 1 (simulation), {summary['profile']} profile, 95 % Wilson intervals")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def report_markdown(summary: dict, res_dir: Path) -> str:
+    L = [f"# TER-DAgger reproduction ({summary['profile']} profile)", "",
+         "Success rates over the evaluation trials (95 % Wilson interval); the paper's number in brackets.", ""]
+    tasks = list(summary["table1"])
+    L += ["## Table 1", "", "| method | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
+    for m in METHODS:
+        cells = []
+        for t in tasks:
+            lo, hi = summary["ci95"][t][m]
+            paper = summary["paper"]["table1"].get(t, {}).get(m)
+            cells.append(f"{100 * summary['table1'][t][m]:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}]"
+                         + (f" ({100 * paper:.0f} %)" if paper is not None else ""))
+        L.append(f"| {m} | " + " | ".join(cells) + " |")
+    L += ["", "![Table 1](table1.png)", "", "## Table 4", "", "| method | " + " | ".join(tasks) + " |",
+          "|---|" + "---|" * len(tasks)]
+    for m in ("ACT", "Base"):
+        L.append(f"| {m} | " + " | ".join(f"{100 * summary['table4'][t][m]:.0f} %" for t in tasks) + " |")
+    for name in ("table5", "table6"):
+        for t, rows in summary[name].items():
+            L += ["", f"## {name.capitalize()} ({t})", "", "| variant | success |", "|---|---|"]
+            L += [f"| {k} | {100 * v:.0f} % |" for k, v in rows.items()]
+    L += ["", "## Detection (precision / recall at 100 % recall threshold)", ""]
+    for t, d in summary["detection"].items():
+        L.append(f"- {t}: " + ", ".join(f"{k} {100 * v['precision']:.0f}/{100 * v['recall']:.0f}"
+                                       for k, v in d.items() if isinstance(v, dict)) + (f" ({d['note']})" if "note" in d else ""))
+    L += ["", "## Interventions", ""]
+    for t, d in summary["interventions"].items():
+        for m, s in d.items():
+            L.append(f"- {t} {m}: {s}")
+    L += ["", "## Stage wall times [s]", "", "| stage | seconds |", "|---|---|"]
+    L += [f"| {k} | {v:.0f} |" for k, v in summary["stage_seconds"].items()]
+    return "\n".join(L) + "\n"
