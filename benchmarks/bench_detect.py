@@ -16,23 +16,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
-from collections.abc import Callable
 
 import numpy as np
 
+from _timing import per_call_ms  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+
 from terdagger.detect import DetectorStep, kl_to_standard_normal, make_detector
 from terdagger.detect.detectors import ScoreFn
-
-
-def per_call_ms(fn: Callable[[], object], n: int, repeats: int) -> float:
-    runs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        runs.append((time.perf_counter() - t0) / n)
-    return 1e3 * float(np.median(runs))
 
 
 def make_steps(n: int, rng: np.random.Generator) -> list[DetectorStep]:

@@ -16,25 +16,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
-from collections.abc import Callable
 
 import numpy as np
+
+from _timing import per_call_ms  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 from terdagger.editing import edit_segment, residual_samples
 from terdagger.geometry import quat_exp, quat_mul
 
 TARGETS_MS = {"edit_segment_ms_n20": 5.0, "residual_samples_ms": 50.0}
-
-
-def per_call_ms(fn: Callable[[], object], n: int, repeats: int) -> float:
-    runs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        runs.append((time.perf_counter() - t0) / n)
-    return 1e3 * float(np.median(runs))
 
 
 def descent(rng: np.random.Generator, n: int, start: np.ndarray, dz_m: float, wobble_rad: float) -> np.ndarray:

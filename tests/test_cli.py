@@ -1,12 +1,10 @@
 """End-to-end CLI runs on tiny settings (subprocesses, as a user would type them)."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest

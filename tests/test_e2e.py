@@ -27,7 +27,7 @@ def test_tiny_loop_end_to_end(tmp_path):
         "--val-frac", "0", "--no-progress", "--threads", "1", *TINY_CHUNK)
     ckpt = tmp_path / "base" / "last.pt"
     assert ckpt.exists()
-    res = run("detect-eval", "--task", "usb", "--policy", str(ckpt), "--episodes", "2", "--max-steps", "25",
+    run("detect-eval", "--task", "usb", "--policy", str(ckpt), "--episodes", "2", "--max-steps", "25",
               "--out", str(tmp_path / "det"), "--stride", "5")
     det = json.loads((tmp_path / "det" / "detection_usb.json").read_text())
     assert len(det["episodes"]) == 2 and (tmp_path / "det" / "detection_usb.png").exists()
@@ -45,7 +45,7 @@ def test_tiny_loop_end_to_end(tmp_path):
     assert summary["interventions"]["interventions"] == 1 and summary["eval"]["seeds"] == [100_000]
     assert 0.0 <= summary["success_rate"] <= 1.0
     # a second run resumes: nothing is collected or trained again
-    res = run("dagger", "--task", "usb", "--policy", str(ckpt), "--out", str(tmp_path / "round"), "--corrections", "1",
+    run("dagger", "--task", "usb", "--policy", str(ckpt), "--out", str(tmp_path / "round"), "--corrections", "1",
               "--threshold", "-1", "--residual-epochs", "1", "--eval-episodes", "1", "--eval-max-steps", "15", *TINY)
     assert len(EpisodeStore.open(tmp_path / "round" / "corrections.zarr")) == 1
     assert json.loads(next((tmp_path / "round").glob("round_*.json")).read_text())["interventions"]["rollouts"] == 1

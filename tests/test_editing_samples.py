@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from terdagger.editing import REGIONS, correct_trajectory, edit_segment, pose_residual, residual_samples
-from terdagger.geometry import quat_exp, quat_mul
+from terdagger.geometry import quat_exp
 
 IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 PRE, TRANSITION, HUMAN, POST = range(4)

@@ -13,7 +13,7 @@ from terdagger.experiments.detection import markdown, save_thresholds, load_thre
 from terdagger.experiments.evaluate import evaluate_policy
 from terdagger.experiments.stats import wilson_interval
 from terdagger.policies import BasePolicyRunner, PolicyOutputError, ResidualRunner, build_policy, save_checkpoint
-from terdagger.runtime import Rollout, run_policy
+from terdagger.runtime import run_policy
 from terdagger.sim import InsertionEnv
 from terdagger.training.profiles import policy_config
 

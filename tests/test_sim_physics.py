@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from terdagger.control import ImpedanceGains
-from terdagger.experts import ScriptedExpert, run_scripted_episode
+from terdagger.experts import run_scripted_episode
 from terdagger.sim import InsertionEnv, Realism, get_task, task_names
 
 CLEAN = Realism.clean()

@@ -135,6 +135,16 @@ def _cmd_tasks(args) -> int:
     return 0
 
 
+def _rollout_args(p: argparse.ArgumentParser, policy_help: str) -> None:
+    """Options shared by the commands that roll a policy out on seeded trials."""
+    p.add_argument("--task", required=True)
+    p.add_argument("--policy", type=Path, required=True, help=policy_help)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed0", type=int, default=100_000, help="first evaluation seed (demos use seeds from 0)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes")
+    p.add_argument("--max-steps", type=int, default=None, help="cap episodes at this many steps (tests)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="terdagger",
@@ -174,14 +184,9 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="success rate of a base (+ residual) policy over seeded trials",
                        description="Roll out a trained policy (optionally with a residual) on N seeds and report "
                                    "the success rate with a 95 % Wilson interval.")
-    e.add_argument("--task", required=True)
-    e.add_argument("--policy", type=Path, required=True, help="base / act / filic checkpoint")
+    _rollout_args(e, "base / act / filic checkpoint")
     e.add_argument("--residual", type=Path, default=None, help="residual checkpoint (optional)")
-    e.add_argument("--episodes", type=int, default=50)
-    e.add_argument("--seed0", type=int, default=100_000, help="first evaluation seed (demos use seeds from 0)")
-    e.add_argument("--workers", type=int, default=1, help="worker processes")
     e.add_argument("--out", type=Path, default=None, help="write the result JSON here")
-    e.add_argument("--max-steps", type=int, default=None, help="cap episodes at this many steps (tests)")
     e.set_defaults(func=_cmd_eval)
 
     de = sub.add_parser("detect-eval", help="evaluate the failure detectors (paper Tables 2 and 3)",
@@ -189,14 +194,9 @@ def build_parser() -> argparse.ArgumentParser:
                                     "detectors, choose each threshold at 100 % recall of failures, write the "
                                     "tables (markdown, JSON), a figure of the score traces, and save the "
                                     "thresholds beside the checkpoint (thresholds.json).")
-    de.add_argument("--task", required=True)
-    de.add_argument("--policy", type=Path, required=True, help="base policy checkpoint")
-    de.add_argument("--episodes", type=int, default=50)
+    _rollout_args(de, "base policy checkpoint")
     de.add_argument("--out", type=Path, default=Path("results/detection"))
-    de.add_argument("--seed0", type=int, default=100_000)
     de.add_argument("--stride", type=int, default=5, help="steps between KL / reconstruction evaluations")
-    de.add_argument("--workers", type=int, default=1)
-    de.add_argument("--max-steps", type=int, default=None, help="cap episodes at this many steps (tests)")
     de.set_defaults(func=_cmd_detect_eval)
 
     dg = sub.add_parser("dagger", help="one TER-DAgger round: corrections, residual data, residual, evaluation",

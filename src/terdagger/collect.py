@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from terdagger.data import EpisodeStore, Source
-from terdagger.experts import PHASE_INSERT, PHASE_REPOSITION, ScriptedExpert, run_scripted_episode
+from terdagger.experts import ScriptedExpert, run_scripted_episode
 
 KINDS = ("base", "corrective")
 OBS_KEYS = ("front", "wrist", "ee_pose", "ee_wrench", "joint_pos", "joint_vel", "joint_torque")
@@ -68,12 +68,10 @@ def record_corrective_demo(env, seed: int, expert: ScriptedExpert, max_fail_step
     target[:3] += off
     final[:3] += off
     poses, phases = expert.base_demo(obs["ee_pose"], target, final)
-    done = False
     for action, phase in zip(poses[:max_fail_steps], phases):
         rec.add(obs, action, int(phase), False, Source.POLICY)
         obs, _, term, trunc, info = env.step(action)
         if term or trunc:
-            done = True
             break
     failure = info["termination"]
     if info["success"]:

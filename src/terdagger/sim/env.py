@@ -12,7 +12,6 @@ stopped on a fault) â€” all ``terminated``; ``"timeout"`` after ``max_steps`` â€
 
 from __future__ import annotations
 
-import dataclasses
 from functools import lru_cache
 
 import gymnasium as gym
