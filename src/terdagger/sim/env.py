@@ -78,7 +78,8 @@ class InsertionEnv(gym.Env):
             self.model, self.gains, workspace_limits(self.task), filter_hz=self.realism.torque_filter_hz,
             q_nullspace=self.q_start, quat_ref=Q_NOMINAL,
         )
-        self.renderer = CameraRenderer(self.model, *self.image_hw, quality=render_quality) if (cameras or render_mode) else None
+        self.renderer = (CameraRenderer(self.model, *self.image_hw, quality=render_quality, cameras=self.cameras or CAMERAS)
+                         if (cameras or render_mode) else None)
         m = self.model
         self._plug_body = m.body("plug").id
         self._socket_mocap = m.body_mocapid[m.body("socket").id]
@@ -199,9 +200,10 @@ class InsertionEnv(gym.Env):
     def _observation(self) -> dict:
         s = self.robot.read_state()
         obs = {}
-        for cam in self.cameras:
-            img = self.renderer.render(self.robot.data, cam)
-            obs[cam] = self._image_noise(img)
+        if self.cameras:
+            images = self.renderer.render_all(self.robot.data)
+            for cam in self.cameras:
+                obs[cam] = self._image_noise(images[cam])
         obs.update(ee_pose=s.ee_pose, ee_wrench=s.ee_wrench, joint_pos=s.q, joint_vel=s.dq, joint_torque=s.tau_j_nm)
         return obs
 
@@ -276,7 +278,8 @@ class InsertionEnv(gym.Env):
     def render(self):
         if self.renderer is None:
             return None
-        return np.concatenate([self.renderer.render(self.robot.data, c) for c in CAMERAS], axis=1)
+        images = self.renderer.render_all(self.robot.data)
+        return np.concatenate([images[c] for c in self.renderer.cameras], axis=1)
 
     def close(self) -> None:
         if self.renderer is not None:

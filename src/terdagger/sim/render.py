@@ -3,6 +3,10 @@
 ``quality="fast"`` (default on CPU) draws the FR3's 2.1k-triangle collision meshes instead of its 232k-triangle
 visual meshes, with shadows, reflections and multisampling off: 460-760 fps at 120x160 on llvmpipe (NOTES.md).
 ``quality="full"`` draws the visual meshes (the paper's look; slow on CPU).
+
+All cameras of one step are drawn side by side into one offscreen buffer and read back with a single
+``mjr_readPixels``: on a software rasteriser the read-back is where the frame is actually finished, so one
+read instead of one per camera saves a synchronisation per step.
 """
 
 from __future__ import annotations
@@ -21,32 +25,64 @@ QUALITIES = ("fast", "full")
 class CameraRenderer:
     """Renders named cameras of one model/data pair into uint8 ``(H, W, 3)`` arrays."""
 
-    def __init__(self, model: mujoco.MjModel, height: int, width: int, quality: str = "fast") -> None:
+    def __init__(self, model: mujoco.MjModel, height: int, width: int, quality: str = "fast",
+                 cameras: tuple[str, ...] = ("front", "wrist")) -> None:
         if quality not in QUALITIES:
             raise ValueError(f"unknown render quality {quality!r}; valid: {', '.join(QUALITIES)}")
+        cameras = tuple(cameras) or ("front",)
         if quality == "fast":
             model.vis.quality.offsamples = 0
-        if height > model.vis.global_.offheight or width > model.vis.global_.offwidth:
-            raise ValueError(f"image {height}x{width} exceeds the model's offscreen buffer "
+        total_w = width * len(cameras)
+        if height > model.vis.global_.offheight or total_w > model.vis.global_.offwidth:
+            raise ValueError(f"{len(cameras)} images of {height}x{width} exceed the model's offscreen buffer "
                              f"{model.vis.global_.offheight}x{model.vis.global_.offwidth}")
-        self.renderer = mujoco.Renderer(model, height, width)
+        self.model = model
+        self.height, self.width, self.quality = height, width, quality
+        self.cameras = cameras
+        self._gl = mujoco.GLContext(total_w, height)
+        self._gl.make_current()
+        self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
+        self._scene = mujoco.MjvScene(model, maxgeom=2000)
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = quality == "full"
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
         self.option = mujoco.MjvOption()
         self.option.geomgroup[:] = 0
         self.option.geomgroup[0] = 1
         self.option.geomgroup[1] = 1
         self.option.geomgroup[2 if quality == "full" else 3] = 1
-        self.quality = quality
-        self.height, self.width = height, width
-        scene = self.renderer.scene
-        scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = quality == "full"
-        scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+        self._pert = mujoco.MjvPerturb()
+        self._cams = {}
+        for name in cameras:
+            cam = mujoco.MjvCamera()
+            cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+            cam.fixedcamid = model.camera(name).id
+            self._cams[name] = cam
+        self._rects = {name: mujoco.MjrRect(i * width, 0, width, height) for i, name in enumerate(cameras)}
+        self._full = mujoco.MjrRect(0, 0, total_w, height)
+        self._buf = np.empty((height, total_w, 3), dtype=np.uint8)
+
+    def render_all(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
+        """One image per camera (new arrays)."""
+        self._gl.make_current()
+        for name, cam in self._cams.items():
+            mujoco.mjv_updateScene(self.model, data, self.option, self._pert, cam, mujoco.mjtCatBit.mjCAT_ALL,
+                                   self._scene)
+            mujoco.mjr_render(self._rects[name], self._scene, self._con)
+        mujoco.mjr_readPixels(self._buf, None, self._full, self._con)
+        img = self._buf[::-1]  # OpenGL rows start at the bottom
+        W = self.width
+        return {name: np.ascontiguousarray(img[:, i * W:(i + 1) * W]) for i, name in enumerate(self.cameras)}
 
     def render(self, data: mujoco.MjData, camera: str) -> np.ndarray:
-        self.renderer.update_scene(data, camera=camera, scene_option=self.option)
-        scene = self.renderer.scene
-        scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = self.quality == "full"
-        scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-        return self.renderer.render()
+        if camera not in self._cams:
+            raise ValueError(f"camera {camera!r} is not rendered here; cameras: {', '.join(self.cameras)}")
+        return self.render_all(data)[camera]
 
     def close(self) -> None:
-        self.renderer.close()
+        if self._con is not None:
+            self._con.free()
+            self._con = None
+        if self._gl is not None:
+            self._gl.free()
+            self._gl = None

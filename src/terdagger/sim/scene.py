@@ -176,7 +176,7 @@ def build_model(task: TaskSpec, joint_friction: bool = False) -> mujoco.MjModel:
     spec.meshdir = str(assets / "meshes")
     spec.option.timestep = 0.001
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-    spec.visual.global_.offwidth = 640
+    spec.visual.global_.offwidth = 1280  # two 640-wide cameras side by side
     spec.visual.global_.offheight = 480
     spec.visual.quality.shadowsize = 0
 
