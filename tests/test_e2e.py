@@ -74,3 +74,32 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     run(*args)
     again = json.loads((tmp_path / "res" / "cpu" / "summary.json").read_text())
     assert again["stage_seconds"] == t
+
+
+def test_dagger_round_killed_mid_way_resumes(tmp_path):
+    """Ctrl-C during the collection of corrections keeps what was collected; a rerun completes the round."""
+    import signal
+    import time
+
+    demos = tmp_path / "demos.zarr"
+    run("collect", "--task", "usb", "--episodes", "1", "--out", str(demos), "--image-size", "48x64")
+    run("train", "--policy", "base", "--data", str(demos), "--out", str(tmp_path / "base"), "--epochs", "1",
+        "--val-frac", "0", "--no-progress", "--threads", "1", *TINY_CHUNK)
+    ckpt = str(tmp_path / "base" / "last.pt")
+    args = ["dagger", "--task", "usb", "--policy", ckpt, "--out", str(tmp_path / "round"), "--corrections", "3",
+            "--threshold", "-1", "--residual-epochs", "1", "--eval-episodes", "1", "--eval-max-steps", "5", *TINY]
+    proc = subprocess.Popen([*CLI, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    commit = tmp_path / "round" / "corrections.zarr" / "episodes.json"
+    deadline = time.time() + 600
+    while time.time() < deadline and not (commit.exists() and json.loads(commit.read_text())["episode_ends"]):
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=120)
+    assert proc.returncode == 130
+    n = len(EpisodeStore.open(tmp_path / "round" / "corrections.zarr"))
+    assert 1 <= n < 3
+    run(*args)
+    corr = EpisodeStore.open(tmp_path / "round" / "corrections.zarr")
+    assert len(corr) == 3
+    seeds = [corr.episode_meta(i)["seed"] for i in range(3)]
+    assert len(set(seeds)) == 3  # nothing collected twice

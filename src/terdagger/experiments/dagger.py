@@ -108,8 +108,14 @@ def human_base_actions(runner_factory, demo_obs: list[dict]) -> np.ndarray:
     return np.stack([runner.step(o)[0] for o in demo_obs])
 
 
-def collect_corrections(cfg: CollectConfig, progress=None, runner=None, env=None) -> EpisodeStore:
-    """Fill ``cfg.out`` with ``cfg.corrections`` corrections (resuming an interrupted collection)."""
+def collect_corrections(cfg: CollectConfig, progress=None, runner=None, env=None, corrector=None) -> EpisodeStore:
+    """Fill ``cfg.out`` with ``cfg.corrections`` corrections (resuming an interrupted collection).
+
+    ``corrector(env, obs, rng) -> terdagger.experts.Correction`` is the human source; the default is the
+    simulated kinesthetic human (``terdagger.experts.correct`` with ``cfg.human``). A real set-up passes one
+    that switches the robot to zero stiffness and records a person's guidance (or a teleoperation device).
+    """
+    corrector = corrector or (lambda env_, obs, rng: correct(env_, obs, rng, cfg.human))
     from terdagger.detect import make_detector
     from terdagger.experiments.detection import load_threshold
     from terdagger.experiments.evaluate import make_env_for, make_runner
@@ -144,7 +150,7 @@ def collect_corrections(cfg: CollectConfig, progress=None, runner=None, env=None
         def on_alarm(env_, obs, info, rollout):
             depth, lateral = env_._insertion()
             holder["oracle_false_alarm"] = bool(lateral <= env_.task.capture_range_m and depth < 0.0)
-            holder["correction"] = correct(env_, obs, rng, cfg.human)
+            holder["correction"] = corrector(env_, obs, rng)
             return {"success": holder["correction"].success}
 
         r = run_policy(env, runner, seed, detector=detector, on_alarm=on_alarm, record_images=True)
