@@ -70,6 +70,7 @@ class ReproduceConfig:
     overrides: dict = field(default_factory=dict)  # per policy type, e.g. {"base": {"d_model": "32"}}
     max_steps: int | None = None  # cap rollouts (tests)
     videos: bool = True
+    threads: int = 1  # torch threads for training (on a shared 2-core CPU one thread is faster than two)
 
 
 class Ledger:
@@ -119,7 +120,7 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
     def train(kind, data, out, init=None, finetune=False):
         epochs = ep.get("finetune" if finetune else kind)
         return str(train_or_resume(cfg.profile, kind, [str(d) for d in data], out, init=init, epochs=epochs,
-                                   overrides=ov.get(kind), progress=False))
+                                   overrides=ov.get(kind), progress=False, threads=cfg.threads))
 
     def evaluate(task, policy, residual=None):
         r = evaluate_policy(task, policy, residual, cfg.trials, workers=cfg.workers, backend=cfg.backend,
