@@ -106,6 +106,7 @@ class InsertionEnv(gym.Env):
         )
         self._steps = 0
         self._jam_count = 0
+        self._max_pen = 0.0
         self._noise_rng = np.random.default_rng(0)
         self._image_noise = ImageNoise(self._noise_rng, 0.0, (*self.image_hw, 3))
         self.socket_pose = np.zeros(7)
@@ -257,7 +258,7 @@ class InsertionEnv(gym.Env):
 
     def _penetration(self) -> float:
         d = self.robot.data
-        return max((-d.contact[i].dist for i in range(d.ncon)), default=0.0)
+        return max(0.0, -float(d.contact.dist.min())) if d.ncon else 0.0
 
     def _info(self, termination: str | None, clipped: bool) -> dict:
         depth, lateral = self._insertion()
@@ -271,7 +272,7 @@ class InsertionEnv(gym.Env):
             "target_pose": self._target_pose.copy(),
             "plug_tip_pose": self.plug_tip_pose(),
             "target_clipped": clipped,
-            "max_penetration_m": self._max_pen if hasattr(self, "_max_pen") else 0.0,
+            "max_penetration_m": self._max_pen,
             "step": self._steps,
         }
 

@@ -146,9 +146,9 @@ class SimRobot(Robot):
         if hand is None:
             self.data.xfrc_applied[:] = 0.0
 
-    def _apply_hand(self) -> np.ndarray:
+    def _apply_hand(self, pose: np.ndarray) -> np.ndarray:
+        """Apply the hand's wrench for the current TCP ``pose`` (Jacobian up to date); its joint torques."""
         d, b = self.data, self._hand_body
-        pose = self._tcp_pose_into(self._pose)
         w = np.asarray(self.hand(pose, self._J @ self._qvel), dtype=np.float64)
         d.xfrc_applied[b, :3] = w[:3]
         # the same wrench about the plug's centre of mass: m_com = m_tcp + (p_tcp - p_com) x f
@@ -161,15 +161,14 @@ class SimRobot(Robot):
         """One 1 ms step: sense, control, integrate."""
         m, d = self.model, self.data
         mujoco.mj_step1(m, d)
+        mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self.tcp_site)
+        pose = self._tcp_pose_into(self._pose)
         tau_ext = self.contact_joint_torques()
         if self.hand is not None:
-            mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self.tcp_site)
-            tau_ext = tau_ext + self._apply_hand()
+            tau_ext = tau_ext + self._apply_hand(pose)
         if self.sensor is not None:
             tau_ext = self.sensor.read(tau_ext)
         self.estimator.update(tau_ext)
-        mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self.tcp_site)
-        pose = self._tcp_pose_into(self._pose)
         self._ctrl[:] = self.controller.compute(self._qpos, self._qvel, pose, self._J, self._bias)
         mujoco.mj_step2(m, d)
 
