@@ -73,7 +73,15 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     t = summary["stage_seconds"]
     run(*args)
     again = json.loads((tmp_path / "res" / "cpu" / "summary.json").read_text())
-    assert again["stage_seconds"] == t
+    assert again["stage_seconds"] == t and again["complete"]
+    # --report-only runs nothing: the same tables from the ledger; on an empty work folder, every cell unfinished
+    run(*args, "--report-only")
+    assert json.loads((tmp_path / "res" / "cpu" / "summary.json").read_text())["table1"] == summary["table1"]
+    empty = [a if a != str(tmp_path / "work") else str(tmp_path / "empty") for a in args]
+    run(*empty, "--report-only")
+    partial = json.loads((tmp_path / "res" / "cpu" / "summary.json").read_text())
+    assert not partial["complete"] and set(partial["table1"]["usb"].values()) == {None}
+    assert "Partial report" in (tmp_path / "res" / "cpu" / "report.md").read_text()
 
 
 def test_dagger_round_killed_mid_way_resumes(tmp_path):

@@ -113,7 +113,8 @@ def _cmd_reproduce(args) -> int:
     reproduce(ReproduceConfig(tuple(args.tasks), args.profile, str(args.work), str(args.results), args.demos,
                               args.corrections, args.trials, args.detect_episodes, tuple(args.ablation_tasks),
                               workers=args.workers, backend=args.backend, image_hw=args.image_size, epochs=epochs,
-                              overrides=overrides, max_steps=args.max_steps, videos=not args.no_videos))
+                              overrides=overrides, max_steps=args.max_steps, videos=not args.no_videos,
+                              report_only=args.report_only))
     return 0
 
 
@@ -245,6 +246,8 @@ def build_parser() -> argparse.ArgumentParser:
                     metavar="TYPE.KEY=VALUE", help="override a policy config field, e.g. base.d_model=128")
     rp.add_argument("--max-steps", type=int, default=None, help="cap evaluation rollouts (tests)")
     rp.add_argument("--no-videos", action="store_true")
+    rp.add_argument("--report-only", action="store_true",
+                    help="run nothing: write the report from the stages finished so far (e.g. while a run goes on)")
     rp.set_defaults(func=_cmd_reproduce)
 
     t = sub.add_parser("tasks", help="list the registered tasks")

@@ -71,27 +71,45 @@ class ReproduceConfig:
     max_steps: int | None = None  # cap rollouts (tests)
     videos: bool = True
     threads: int = 1  # torch threads for training (on a shared 2-core CPU one thread is faster than two)
+    report_only: bool = False  # run no stage; report the finished ones
 
 
 class Ledger:
-    """``stages.json``: finished stages, their outputs and wall times (written atomically)."""
+    """``stages.json``: finished stages, their outputs and wall times.
+
+    Several ``reproduce`` processes may share one ledger (e.g. one per task, to use both cores while each
+    trains on one): a finished stage is merged into the file as it is on disk, under an exclusive lock, and
+    written atomically, so no process drops another's stages.
+    """
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.data = json.loads(path.read_text()) if path.exists() else {}
+        self.data = self._read()
+
+    def _read(self) -> dict:
+        return json.loads(self.path.read_text()) if self.path.exists() else {}
 
     def run(self, name: str, fn):
         if name in self.data:
             return self.data[name]["output"]
         t0 = time.perf_counter()
         out = fn()
-        self.data[name] = {"output": out, "seconds": time.perf_counter() - t0}
-        tmp = self.path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.data, indent=1, default=str))
-        os.replace(tmp, self.path)
+        self.record(name, out, time.perf_counter() - t0)
         return out
 
+    def record(self, name: str, output, seconds: float) -> None:
+        import fcntl
+
+        with open(self.path.with_suffix(".lock"), "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            self.data = self._read()
+            self.data[name] = {"output": output, "seconds": seconds}
+            tmp = self.path.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text(json.dumps(self.data, indent=1, default=str))
+            os.replace(tmp, self.path)
+
     def seconds(self) -> dict[str, float]:
+        self.data = self._read()
         return {k: v["seconds"] for k, v in self.data.items()}
 
 
@@ -99,7 +117,18 @@ def _subset_tag(regions) -> str:
     return "-".join(r for r in regions)
 
 
+FULL = ("pre", "transition", "human", "post")
+
+
 def reproduce(cfg: ReproduceConfig, console=None) -> dict:
+    """Run (or continue) every stage of ``cfg`` and write the report; with ``cfg.report_only`` run nothing and
+    report the stages finished so far (unfinished cells are ``None`` in ``summary.json``, "–" in the report).
+
+    Per task the stages go in order of what the paper's headline needs first: base policy -> detector ->
+    TER-DAgger corrections -> residual -> evaluation of Base and TER-DAgger; then ACT and FILIC, Finetune,
+    HG-DAgger, Retrain (each evaluated as soon as it is trained), then the ablation residuals, then videos.
+    A session that stops early thus leaves the most important numbers finished.
+    """
     from rich.console import Console
 
     from terdagger.collect import collect
@@ -117,6 +146,12 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
     ep = cfg.epochs
     ov = cfg.overrides
 
+    def stage(name, fn):
+        if cfg.report_only:
+            return ledger.data.get(name, {}).get("output")
+        console.log(f"stage {name}")
+        return ledger.run(name, fn)
+
     def train(kind, data, out, init=None, finetune=False):
         epochs = ep.get("finetune" if finetune else kind)
         return str(train_or_resume(cfg.profile, kind, [str(d) for d in data], out, init=init, epochs=epochs,
@@ -132,68 +167,84 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
     for task in cfg.tasks:
         T = work / task
         console.rule(f"{task}")
-        demos = ledger.run(f"{task}/demos", lambda: str(collect(task, cfg.demos, T / "demos.zarr", "base", hw).path))
-        ckpt = {k: ledger.run(f"{task}/train/{k}", lambda k=k: train(k, [demos], T / k)) for k in ("act", "filic", "base")}
-        det = ledger.run(f"{task}/detect", lambda: detect_eval(task, ckpt["base"], cfg.detect_episodes, res_dir / "detection",
-                                                               workers=cfg.workers, console=console,
-                                                               max_steps=cfg.max_steps, backend=cfg.backend))
+        runs: dict[str, tuple] = {}
+        evals: dict[str, dict | None] = {}
+
+        def evaluated(method, policy, residual=None):
+            runs[method] = (policy, residual)
+            evals[method] = stage(f"{task}/eval/{method}", lambda: evaluate(task, policy, residual))
+
+        # the base policy, the detector and TER-DAgger: the paper's headline first
+        demos = stage(f"{task}/demos", lambda: str(collect(task, cfg.demos, T / "demos.zarr", "base", hw).path))
+        ckpt = {"base": stage(f"{task}/train/base", lambda: train("base", [demos], T / "base"))}
+        det = stage(f"{task}/detect", lambda: detect_eval(task, ckpt["base"], cfg.detect_episodes, res_dir / "detection",
+                                                          workers=cfg.workers, console=console,
+                                                          max_steps=cfg.max_steps, backend=cfg.backend)) or {}
         summary["detection"][task] = {d: {"precision": v["precision"], "recall": v["recall"], "threshold": v["threshold"]}
                                       for d, v in det.get("detectors", {}).items()}
         threshold = det.get("detectors", {}).get("force", {}).get("threshold")
-        if threshold is None:
+        if threshold is None and det:
             threshold = _fallback_threshold(res_dir / "detection" / f"detection_{task}.json")
             summary["detection"][task]["note"] = f"{det.get('note')}; DAgger threshold fell back to {threshold:.3g}"
-        corr = ledger.run(f"{task}/ter/corrections", lambda: str(collect_corrections(CollectConfig(
+        corr = stage(f"{task}/ter/corrections", lambda: str(collect_corrections(CollectConfig(
             task, ckpt["base"], str(T / "ter" / "corrections.zarr"), cfg.corrections, "force", threshold)).path))
-        variants = [(tuple(("pre", "transition", "human", "post")), 20)]
-        if task in cfg.ablation_tasks:
-            variants += [(s, 20) for s in region_subsets() if s != ("pre",) and len(s) < 4]
-            variants += [(("pre", "transition", "human", "post"), n) for n in cfg.n_points if n != 20]
-        residuals = {}
-        for regions, n in variants:
+
+        def residual(regions, n):
             tag = f"n{n}_{_subset_tag(regions)}"
-            store = ledger.run(f"{task}/ter/data/{tag}", lambda r=regions, n=n, tag=tag: str(
-                build_residual_store(corr, T / "ter" / f"residual_{tag}.zarr", n, r).path))
-            residuals[(regions, n)] = ledger.run(f"{task}/ter/train/{tag}",
-                                                 lambda s=store, tag=tag: train("residual", [s], T / "ter" / tag))
-        hg_corr = ledger.run(f"{task}/hg/corrections", lambda: str(collect_corrections(CollectConfig(
+            store = stage(f"{task}/ter/data/{tag}", lambda: str(
+                build_residual_store(corr, T / "ter" / f"residual_{tag}.zarr", n, regions).path))
+            return stage(f"{task}/ter/train/{tag}", lambda: train("residual", [store], T / "ter" / tag))
+
+        full = residual(FULL, 20)
+        evaluated("Base", ckpt["base"])
+        evaluated("TER-DAgger", ckpt["base"], full)
+        # the baselines trained on the 100 demonstrations
+        for kind, method in (("act", "ACT"), ("filic", "FILIC")):
+            ckpt[kind] = stage(f"{task}/train/{kind}", lambda k=kind: train(k, [demos], T / k))
+            evaluated(method, ckpt[kind])
+        # the baselines that use the 50 corrections: X_correct (Finetune, Retrain) and oracle takeovers (HG-DAgger)
+        corrected = stage(f"{task}/xcorrect/data", lambda: str(build_corrected_store(corr, T / "xcorrect.zarr", 20).path))
+        evaluated("Finetune", stage(f"{task}/finetune/train", lambda: train("base", [corrected], T / "finetune",
+                                                                          init=ckpt["base"], finetune=True)))
+        hg_corr = stage(f"{task}/hg/corrections", lambda: str(collect_corrections(CollectConfig(
             task, ckpt["base"], str(T / "hg" / "corrections.zarr"), cfg.corrections, "oracle")).path))
-        takeover = ledger.run(f"{task}/hg/data", lambda: str(build_takeover_store(hg_corr, T / "hg" / "takeover.zarr").path))
-        hg = ledger.run(f"{task}/hg/train", lambda: train("base", [takeover], T / "hg" / "base", init=ckpt["base"],
-                                                          finetune=True))
-        corrected = ledger.run(f"{task}/xcorrect/data", lambda: str(build_corrected_store(corr, T / "xcorrect.zarr", 20).path))
-        retrain = ledger.run(f"{task}/retrain/train", lambda: train("base", [demos, corrected], T / "retrain"))
-        finetune = ledger.run(f"{task}/finetune/train", lambda: train("base", [corrected], T / "finetune",
-                                                                      init=ckpt["base"], finetune=True))
-        full = residuals[(("pre", "transition", "human", "post"), 20)]
-        runs = {"ACT": (ckpt["act"], None), "FILIC": (ckpt["filic"], None), "Base": (ckpt["base"], None),
-                "HG-DAgger": (hg, None), "Retrain": (retrain, None), "Finetune": (finetune, None),
-                "TER-DAgger": (ckpt["base"], full)}
-        for (regions, n), path in residuals.items():
-            if (regions, n) != (("pre", "transition", "human", "post"), 20):
-                runs[f"TER[{_subset_tag(regions)},N={n}]"] = (ckpt["base"], path)
-        evals = {m: ledger.run(f"{task}/eval/{m}", lambda p=p: evaluate(task, *p)) for m, p in runs.items()}
-        summary["table1"][task] = {m: evals[m]["rate"] for m in METHODS}
-        summary["table4"][task] = {"ACT": evals["ACT"]["rate"], "Base": evals["Base"]["rate"]}
+        takeover = stage(f"{task}/hg/data", lambda: str(build_takeover_store(hg_corr, T / "hg" / "takeover.zarr").path))
+        evaluated("HG-DAgger", stage(f"{task}/hg/train", lambda: train("base", [takeover], T / "hg" / "base",
+                                                                     init=ckpt["base"], finetune=True)))
+        evaluated("Retrain", stage(f"{task}/retrain/train", lambda: train("base", [demos, corrected], T / "retrain")))
+        # Tables 5 and 6: the residual from every region subset, and from other n_points
         if task in cfg.ablation_tasks:
-            t5 = {"Base Policy": evals["Base"]["rate"]}
-            for (regions, n) in residuals:
-                if n == 20:
-                    name = SUBSET_NAMES[regions]
-                    t5[name] = evals["TER-DAgger" if len(regions) == 4 else f"TER[{_subset_tag(regions)},N=20]"]["rate"]
+            variants = [(s, 20) for s in region_subsets() if s != ("pre",) and len(s) < 4]
+            variants += [(FULL, n) for n in cfg.n_points if n != 20]
+            for regions, n in variants:
+                evaluated(f"TER[{_subset_tag(regions)},N={n}]", ckpt["base"], residual(regions, n))
+
+        def rate(m):
+            return None if evals.get(m) is None else evals[m]["rate"]
+
+        summary["table1"][task] = {m: rate(m) for m in METHODS}
+        summary["table4"][task] = {"ACT": rate("ACT"), "Base": rate("Base")}
+        if task in cfg.ablation_tasks:
+            t5 = {"Base Policy": rate("Base")}
+            for regions, name in SUBSET_NAMES.items():
+                t5[name] = rate("TER-DAgger" if len(regions) == 4 else f"TER[{_subset_tag(regions)},N=20]")
             summary["table5"][task] = t5
-            summary["table6"][task] = {n: evals["TER-DAgger" if n == 20 else f"TER[pre-transition-human-post,N={n}]"]["rate"]
+            summary["table6"][task] = {n: rate("TER-DAgger" if n == 20 else f"TER[{_subset_tag(FULL)},N={n}]")
                                        for n in cfg.n_points}
-        summary["interventions"][task] = {"TER-DAgger": rollout_stats(corr), "HG-DAgger": rollout_stats(hg_corr)}
-        summary.setdefault("ci95", {})[task] = {m: evals[m]["ci95"] for m in evals}
-        summary.setdefault("seeds", {})[task] = {m: [evals[m]["seeds"][0], evals[m]["seeds"][-1]] for m in evals}
-        if cfg.videos:
-            ledger.run(f"{task}/videos", lambda: _videos(task, runs, evals, res_dir / "videos", cfg.max_steps))
+        summary["interventions"][task] = {m: rollout_stats(c) for m, c in (("TER-DAgger", corr), ("HG-DAgger", hg_corr))
+                                          if c is not None}
+        summary.setdefault("ci95", {})[task] = {m: e["ci95"] for m, e in evals.items() if e is not None}
+        summary.setdefault("seeds", {})[task] = {m: [e["seeds"][0], e["seeds"][-1]] for m, e in evals.items()
+                                                 if e is not None}
+        if cfg.videos and all(evals.get(m) is not None for m in METHODS):
+            stage(f"{task}/videos", lambda: _videos(task, runs, evals, res_dir / "videos", cfg.max_steps))
     summary["stage_seconds"] = ledger.seconds()
+    summary["complete"] = all(v is not None for t in ("table1", "table4", "table5", "table6")
+                              for rows in summary[t].values() for v in rows.values())
     (res_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     plot_table1(summary, res_dir / "table1.png")
     (res_dir / "report.md").write_text(report_markdown(summary, res_dir))
-    console.print(f"report: {res_dir / 'report.md'}")
+    console.print(f"report: {res_dir / 'report.md'}" + ("" if summary["complete"] else " (partial: rerun to continue)"))
     return summary
 
 
@@ -236,9 +287,13 @@ def plot_table1(summary: dict, path: Path) -> Path:
     w = 0.8 / max(1, len(tasks))
     x = np.arange(len(METHODS))
     for i, t in enumerate(tasks):
-        rates = np.array([summary["table1"][t][m] for m in METHODS])
-        ci = np.array([summary["ci95"][t][m] for m in METHODS])
-        ax.bar(x + i * w, 100 * rates, w, label=f"{t} (ours)", yerr=[100 * (rates - ci[:, 0]), 100 * (ci[:, 1] - rates)],
+        done = [m for m in METHODS if summary["table1"][t][m] is not None]
+        if not done:
+            continue
+        xs = np.array([METHODS.index(m) for m in done])
+        rates = np.array([summary["table1"][t][m] for m in done])
+        ci = np.array([summary["ci95"][t][m] for m in done])
+        ax.bar(xs + i * w, 100 * rates, w, label=f"{t} (ours)", yerr=[100 * (rates - ci[:, 0]), 100 * (ci[:, 1] - rates)],
                capsize=2)
         paper = summary["paper"]["table1"].get(t)
         if paper:
@@ -248,34 +303,43 @@ def plot_table1(summary: dict, path: Path) -> Path:
     ax.set_ylabel("success [%]")
     ax.set_ylim(0, 105)
     ax.legend(fontsize=7)
-    ax.set_title(f"Table 1 (simulation), {summary['profile']} profile, 95 % Wilson intervals")
+    ax.set_title(f"Table 1 (simulation), {summary['profile']} profile, 95 % Wilson intervals"
+                 + ("" if summary.get("complete", True) else " (partial)"), fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
 
 
+def _pct(rate) -> str:
+    return "–" if rate is None else f"{100 * rate:.0f} %"
+
+
 def report_markdown(summary: dict, res_dir: Path) -> str:
     L = [f"# TER-DAgger reproduction ({summary['profile']} profile)", "",
          "Success rates over the evaluation trials (95 % Wilson interval); the paper's number in brackets.", ""]
+    if not summary.get("complete", True):
+        L += ["**Partial report**: cells marked – are stages not finished yet (rerun `terdagger reproduce`).", ""]
     tasks = list(summary["table1"])
     L += ["## Table 1", "", "| method | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
     for m in METHODS:
         cells = []
         for t in tasks:
-            lo, hi = summary["ci95"][t][m]
             paper = summary["paper"]["table1"].get(t, {}).get(m)
-            cells.append(f"{100 * summary['table1'][t][m]:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}]"
-                         + (f" ({100 * paper:.0f} %)" if paper is not None else ""))
+            ours = "–"
+            if summary["table1"][t][m] is not None:
+                lo, hi = summary["ci95"][t][m]
+                ours = f"{100 * summary['table1'][t][m]:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}]"
+            cells.append(ours + (f" ({100 * paper:.0f} %)" if paper is not None else ""))
         L.append(f"| {m} | " + " | ".join(cells) + " |")
     L += ["", "![Table 1](table1.png)", "", "## Table 4", "", "| method | " + " | ".join(tasks) + " |",
           "|---|" + "---|" * len(tasks)]
     for m in ("ACT", "Base"):
-        L.append(f"| {m} | " + " | ".join(f"{100 * summary['table4'][t][m]:.0f} %" for t in tasks) + " |")
+        L.append(f"| {m} | " + " | ".join(_pct(summary['table4'][t][m]) for t in tasks) + " |")
     for name in ("table5", "table6"):
         for t, rows in summary[name].items():
             L += ["", f"## {name.capitalize()} ({t})", "", "| variant | success |", "|---|---|"]
-            L += [f"| {k} | {100 * v:.0f} % |" for k, v in rows.items()]
+            L += [f"| {k} | {_pct(v)} |" for k, v in rows.items()]
     L += ["", "## Detection (precision / recall at 100 % recall threshold)", ""]
     for t, d in summary["detection"].items():
         L.append(f"- {t}: " + ", ".join(f"{k} {100 * v['precision']:.0f}/{100 * v['recall']:.0f}"

@@ -70,6 +70,8 @@ def add_train_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     p.add_argument("--val-frac", type=float, default=0.1, help="fraction of episodes for validation (default: 0.1)")
     p.add_argument("--sampling", choices=SAMPLINGS, help="epoch = one start per episode / every step "
                    "(default: episode; step for residual)")
+    p.add_argument("--items-per-epoch", type=_positive_int, metavar="N",
+                   help="cap an epoch at N random samples, fresh each epoch (default: the profile's; cpu residual 2048)")
     p.add_argument("--checkpoint-every", type=_positive_int, metavar="EPOCHS", help="checkpoint period (profile)")
     p.add_argument("--backbone-weights", metavar="PATH", help="torchvision ResNet-18 state dict for the image encoders")
     p.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes (default: 0)")
@@ -99,7 +101,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         lr=args.lr, init=args.init, overrides=overrides, policy=policy, seed=args.seed, val_frac=args.val_frac,
         device=args.device, resume=args.resume, sampling=args.sampling, checkpoint_every=args.checkpoint_every,
         backbone_weights=args.backbone_weights, num_workers=args.num_workers, threads=args.threads,
-        progress=not args.no_progress)
+        progress=not args.no_progress, items_per_epoch=args.items_per_epoch)
 
 
 def run_train(args: argparse.Namespace) -> int:

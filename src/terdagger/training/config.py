@@ -20,6 +20,8 @@ class TrainConfig:
     An *epoch* with ``sampling="episode"`` (ACT's, the default for act / filic / base) draws one
     random start step from every training episode; with ``sampling="step"`` (the default for the
     residual, whose data are per-step tuples) it visits every step of every training episode once.
+    ``items_per_epoch`` caps an epoch at that many items, drawn afresh (without replacement) each epoch:
+    the cpu profile's residual uses it so an epoch is minutes, not an hour, on 2 cores.
     """
 
     policy: PolicyConfig
@@ -32,6 +34,7 @@ class TrainConfig:
     weight_decay: float = 1e-4
     grad_clip_norm: float = 0.0  # 0 = no clipping
     sampling: str = "episode"  # one of SAMPLINGS
+    items_per_epoch: int | None = None  # None: the whole plan of ``sampling``
     val_frac: float = 0.1  # fraction of episodes held out (split by episode, seeded)
     val_every: int = 1  # epochs between validations (and always after the last epoch)
     val_starts_per_episode: int = 8  # fixed, evenly spaced validation samples per episode
@@ -62,6 +65,10 @@ class TrainConfig:
                 bad(f"{name} must be > 0, got {getattr(self, name)!r}")
         if self.weight_decay < 0 or self.grad_clip_norm < 0:
             bad("weight_decay and grad_clip_norm must be >= 0")
+        if self.items_per_epoch is not None and (not isinstance(self.items_per_epoch, int)
+                                                 or isinstance(self.items_per_epoch, bool)
+                                                 or self.items_per_epoch < 1):
+            bad(f"items_per_epoch must be None or an int >= 1, got {self.items_per_epoch!r}")
         if self.sampling not in SAMPLINGS:
             bad(f"sampling must be one of {SAMPLINGS}, got {self.sampling!r}")
         if not 0.0 <= self.val_frac < 1.0:
@@ -92,12 +99,13 @@ def make_train_config(profile: str, policy_type: str, data: tuple[str, ...] | li
                       policy: PolicyConfig | None = None, seed: int = 0, val_frac: float = 0.1,
                       device: str = "auto", resume: bool = False, sampling: str | None = None,
                       checkpoint_every: int | None = None, backbone_weights: str | None = None,
-                      num_workers: int = 0, threads: int = 0, progress: bool = True) -> TrainConfig:
+                      num_workers: int = 0, threads: int = 0, progress: bool = True,
+                      items_per_epoch: int | None = None) -> TrainConfig:
     """A :class:`TrainConfig` from a profile's defaults, with explicit overrides.
 
     ``policy`` (e.g. the config of the ``init`` checkpoint) replaces the profile's architecture;
     ``overrides`` (``{"d_model": "128"}``) are then applied to it. With ``init``, ``epochs`` defaults to
-    the profile's fine-tuning epochs.
+    the profile's fine-tuning epochs; ``items_per_epoch`` to the profile's.
     """
     defaults = train_defaults(profile, policy_type)
     pcfg = policy if policy is not None else policy_config(profile, policy_type)
@@ -113,6 +121,7 @@ def make_train_config(profile: str, policy_type: str, data: tuple[str, ...] | li
         batch_size=batch_size or defaults.batch_size, lr=lr or defaults.lr,
         lr_backbone=lr or defaults.lr_backbone, weight_decay=defaults.weight_decay,
         sampling=sampling or ("step" if residual else "episode"), val_frac=val_frac,
+        items_per_epoch=items_per_epoch if items_per_epoch is not None else defaults.items_per_epoch,
         checkpoint_every=checkpoint_every or min(defaults.checkpoint_every, epochs), seed=seed,
         device=device, resume=resume, init=init, backbone_weights=backbone_weights, num_workers=num_workers,
         threads=threads, progress=progress, profile=profile,

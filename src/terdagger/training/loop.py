@@ -128,6 +128,12 @@ def _check_resumable(config: TrainConfig, ckpt: dict[str, Any], path: Path) -> N
             log.warning("resuming with %s = %r (the run started with %r)", key, config.to_json()[key], saved[key])
 
 
+def _epoch_plan(train_ds, config: TrainConfig, epoch: int) -> list[tuple[int, int]]:
+    """The (episode, start) items of one epoch: the sampling plan, shuffled, cut to ``items_per_epoch``."""
+    plan = train_ds.plan(config.sampling, np.random.default_rng([config.seed, epoch]))
+    return plan if config.items_per_epoch is None else plan[: config.items_per_epoch]
+
+
 def _write_json(path: Path, obj: Any) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(obj, indent=2, sort_keys=True))
@@ -180,7 +186,7 @@ def train(config: TrainConfig) -> Path:
     metrics_path = out / "metrics.csv"
     val_plan = val_ds.fixed_plan(config.val_starts_per_episode) if val_ds is not None else []
 
-    n_items = len(train_ds.plan(config.sampling, np.random.default_rng(0)))
+    n_items = len(_epoch_plan(train_ds, config, 0))
     per_epoch = math.ceil(n_items / config.batch_size)
     total = per_epoch * max(config.epochs - start_epoch, 0)
     bar = tqdm(total=total, desc=f"train {config.policy.type}", unit="batch", disable=not config.progress,
@@ -190,7 +196,7 @@ def train(config: TrainConfig) -> Path:
     try:
         for epoch in range(start_epoch, config.epochs):
             torch.manual_seed(config.seed * 1_000_003 + epoch)
-            plan = train_ds.plan(config.sampling, np.random.default_rng([config.seed, epoch]))
+            plan = _epoch_plan(train_ds, config, epoch)
             t0 = time.perf_counter()
             sums: dict[str, float] = {}
             seen = 0

@@ -1,0 +1,73 @@
+"""The reproduction's stage ledger (shared by several processes) and the per-epoch sample cap."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+
+import numpy as np
+import pytest
+
+from terdagger.experiments.reproduce import Ledger
+from terdagger.training.config import make_train_config
+from terdagger.training.loop import _epoch_plan
+
+
+def _finish_stages(path, prefix, n):
+    ledger = Ledger(path)
+    for i in range(n):
+        ledger.run(f"{prefix}/{i}", lambda i=i: f"{prefix}-{i}")
+
+
+def test_two_processes_sharing_a_ledger_keep_each_others_stages(tmp_path):
+    path = tmp_path / "stages.json"
+    ctx = mp.get_context("spawn")
+    procs = [ctx.Process(target=_finish_stages, args=(path, p, 25)) for p in ("usb", "two_pin")]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(60)
+        assert p.exitcode == 0
+    data = json.loads(path.read_text())
+    assert sorted(data) == sorted([f"usb/{i}" for i in range(25)] + [f"two_pin/{i}" for i in range(25)])
+    assert data["two_pin/3"]["output"] == "two_pin-3"
+
+
+def test_a_finished_stage_is_skipped_and_not_rerun(tmp_path):
+    path = tmp_path / "stages.json"
+    calls = []
+    Ledger(path).run("a", lambda: calls.append(1) or "out")
+    assert Ledger(path).run("a", lambda: calls.append(2) or "other") == "out"
+    assert calls == [1]
+    assert set(Ledger(path).seconds()) == {"a"}
+
+
+class _Plan:
+    def __init__(self, n):
+        self.n = n
+
+    def plan(self, sampling, rng):
+        return [(0, int(i)) for i in rng.permutation(self.n)]
+
+
+def test_items_per_epoch_caps_an_epoch_with_fresh_samples_each_epoch():
+    cfg = make_train_config("cpu", "residual", ["x.zarr"], "out")
+    assert cfg.items_per_epoch == 2048  # the cpu profile's residual cap
+    ds = _Plan(10_000)
+    e0, e1 = _epoch_plan(ds, cfg, 0), _epoch_plan(ds, cfg, 1)
+    assert len(e0) == len(e1) == 2048
+    assert len(set(e0)) == 2048  # without replacement
+    assert set(e0) != set(e1)  # a different subset each epoch
+    assert _epoch_plan(ds, cfg, 0) == e0  # seeded
+    full = make_train_config("cpu", "base", ["x.zarr"], "out")
+    assert full.items_per_epoch is None and len(_epoch_plan(ds, full, 0)) == 10_000
+    assert len(_epoch_plan(_Plan(100), cfg, 0)) == 100  # a small store: the whole plan
+    assert make_train_config("paper", "residual", ["x.zarr"], "out").items_per_epoch is None
+
+
+@pytest.mark.parametrize("bad", [0, -3, 2.5, True])
+def test_items_per_epoch_rejects_nonsense(bad):
+    with pytest.raises(ValueError, match="items_per_epoch"):
+        make_train_config("cpu", "residual", ["x.zarr"], "out", items_per_epoch=bad)
+
+
