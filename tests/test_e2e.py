@@ -48,6 +48,16 @@ def test_tiny_loop_end_to_end(tmp_path):
     run("dagger", "--task", "usb", "--policy", str(ckpt), "--out", str(tmp_path / "round"), "--corrections", "1",
               "--threshold", "-1", "--residual-epochs", "1", "--eval-episodes", "1", "--eval-max-steps", "15", *TINY)
     assert len(EpisodeStore.open(tmp_path / "round" / "corrections.zarr")) == 1
+    # a second round: base + round 1's residual rolls out, and the residual trains on both rounds' samples
+    run("dagger", "--task", "usb", "--policy", str(ckpt), "--out", str(tmp_path / "round"), "--corrections", "1",
+        "--threshold", "-1", "--residual-epochs", "1", "--eval-episodes", "1", "--eval-max-steps", "15", "--rounds", "2",
+        *TINY)
+    r2 = tmp_path / "round" / "round_2"
+    corr2 = EpisodeStore.open(r2 / "corrections.zarr")
+    assert len(corr2) == 1 and corr2.meta["residual"].endswith("last.pt")
+    s2 = json.loads(next(r2.glob("round_*.json")).read_text())
+    assert s2["round"] == 2 and s2["rollout_residual"] == summary["residual"] and len(s2["residual_data"]) == 2
+    assert len(EpisodeStore.open(tmp_path / "round" / "corrections.zarr")) == 1  # round 1 untouched
     assert json.loads(next((tmp_path / "round").glob("round_*.json")).read_text())["interventions"]["rollouts"] == 1
 
 

@@ -97,3 +97,24 @@ def test_paper_image_size_selectable():
     obs, _ = e.reset(seed=0)
     assert obs["front"].shape == (480, 640, 3)
     e.close()
+
+
+def test_image_noise_matches_a_rolled_numpy_reference():
+    """The one-pass kernel equals clip(img + roll(bank[k], (dy, dx))) with the same random draws."""
+    from terdagger.sim.sensors import ImageNoise
+
+    shape = (12, 16, 3)
+    img = np.random.default_rng(0).integers(0, 256, shape).astype(np.uint8)
+    img[0, 0] = 0
+    img[1, 1] = 255  # saturation at both ends
+    noise = ImageNoise(np.random.default_rng(5), 20.0, shape, bank=4)
+    ref_rng = np.random.default_rng(5)
+    bank = np.rint(ref_rng.normal(0.0, 20.0, (4, *shape))).astype(np.int16)
+    for _ in range(5):
+        k, dy, dx = ref_rng.integers(4), ref_rng.integers(shape[0]), ref_rng.integers(shape[1])
+        want = np.clip(img.astype(np.int16) + np.roll(bank[k], (dy, dx), axis=(0, 1)), 0, 255).astype(np.uint8)
+        got = noise(img)
+        assert got.dtype == np.uint8 and np.array_equal(got, want)
+    assert ImageNoise(np.random.default_rng(0), 0.0, shape)(img) is img
+    with pytest.raises(ValueError, match="shape"):
+        noise(img[:, :8])

@@ -175,3 +175,46 @@ def test_200_random_episodes_are_stable():
                 assert np.all(np.isfinite(obs[k])), (i, k)
             assert info["termination"] != "fault", i
             assert np.all(np.abs(obs["joint_vel"]) < 5.0), i
+
+
+@pytest.mark.parametrize("realism", ["default", "clean"])
+def test_fused_control_step_is_bit_identical_to_the_separate_calls(monkeypatch, realism):
+    """SimRobot's one-call fast path (sensor, filter, pose, law) against the general path, through an
+    insertion with contact and torque-sensor noise (or none): the same trajectory to the last bit."""
+    from terdagger.sim.robot import SimRobot
+
+    def episode():
+        env = InsertionEnv("usb", cameras=(), realism=Realism() if realism == "default" else CLEAN)
+        trace = []
+        out = run_scripted_episode(env, seed=7, on_step=lambda obs, a, info, phase: trace.append(
+            np.concatenate([obs["ee_pose"], obs["ee_wrench"], obs["joint_pos"], obs["joint_vel"]])))
+        return out["success"], np.array(trace), env.robot.data.qpos.copy()
+
+    fused = episode()
+    calls = []
+    original = SimRobot._fused_sense_and_control
+    monkeypatch.setattr(SimRobot, "_fused_sense_and_control", lambda self: calls.append(1) and False)
+    separate = episode()
+    monkeypatch.setattr(SimRobot, "_fused_sense_and_control", original)
+    assert calls, "the fast path was never eligible"
+    assert fused[0] and separate[0]
+    assert fused[1].shape == separate[1].shape and np.array_equal(fused[1], separate[1])
+    assert np.array_equal(fused[2], separate[2])
+
+
+def test_fused_step_hands_a_joint_limit_to_the_general_path(usb_env):
+    """At a joint limit qfrc_constraint is not contact-only: the fused call declines (no noise row used)."""
+    from terdagger.sim.sensors import JointTorqueSensor
+
+    r = usb_env.robot
+    usb_env.reset(seed=0)
+    r.sensor = JointTorqueSensor(np.random.default_rng(0), 0.05, 0.001, 0.2)
+    r.control_step()  # primes the estimator
+    r.data.qpos[0] = r.model.jnt_range[0, 1] + 1e-3  # beyond the upper limit of joint 1
+    import mujoco
+
+    mujoco.mj_step1(r.model, r.data)
+    k_before = r.sensor._k
+    assert r._fused_sense_and_control() is False
+    assert r.sensor._k == k_before
+    r.sensor = None

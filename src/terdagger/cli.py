@@ -95,7 +95,7 @@ def _cmd_dagger(args) -> int:
     _task_list([args.task])
     run_round(RoundConfig(args.task, str(args.policy), str(args.out), args.corrections, args.profile, args.threshold,
                           args.n_points, tuple(args.regions), args.residual_epochs, dict(args.overrides or []),
-                          args.eval_episodes, args.eval_max_steps, args.workers))
+                          args.eval_episodes, args.eval_max_steps, args.workers, rounds=args.rounds))
     return 0
 
 
@@ -220,6 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
     dg.add_argument("--eval-episodes", type=int, default=50)
     dg.add_argument("--eval-max-steps", type=int, default=None, help="cap evaluation episodes (tests)")
     dg.add_argument("--workers", type=int, default=1)
+    dg.add_argument("--rounds", type=int, default=1,
+                    help="DAgger rounds (default 1, as in the paper); round r >= 2 rolls out base + the previous "
+                         "residual, in OUT/round_r, and trains on the samples of all rounds so far")
     dg.set_defaults(func=_cmd_dagger)
 
     rp = sub.add_parser("reproduce", help="the paper's simulation experiments end to end (resumable)",

@@ -213,6 +213,25 @@ class CartesianImpedanceController:
             status = _k.controller_step(q, dq, pose, J, bias_nm, self._buf, self._null_proj)
             if status == _k.STATUS_OK:
                 return self._tau
+            return self.on_status(status, dq, bias_nm)
+        return self._fault_torque(dq, bias_nm)
+
+    @property
+    def ready_for_kernel(self) -> bool:
+        """Started and not faulted: a caller may run ``_kernel.controller_step`` on ``kernel_buffers`` itself
+        (the simulator fuses it with its sensing), then hand a non-OK status to :meth:`on_status`."""
+        return self._started and self.fault is None
+
+    @property
+    def kernel_buffers(self) -> tuple[np.ndarray, np.ndarray]:
+        """(packed state/parameter buffer, null-space projector) that ``_kernel.controller_step`` takes."""
+        return self._buf, self._null_proj
+
+    def on_status(self, status: int, dq: np.ndarray, bias_nm: np.ndarray) -> np.ndarray:
+        """The torque after a kernel step returned ``status``: the law's torque, or the latched stop on fault."""
+        if status == _k.STATUS_OK:
+            return self._tau
+        if self.fault is None:
             self.fault = "non-finite robot state" if status == _k.STATUS_BAD_STATE else "non-finite torque command"
         return self._fault_torque(dq, bias_nm)
 

@@ -38,6 +38,11 @@ class WrenchEstimator:
         self.tau_filtered_nm[:] = 0.0
         self._primed = False
 
+    @property
+    def primed(self) -> bool:
+        """True once the filter holds a sample (from then on every update is the plain smoother step)."""
+        return self._primed
+
     def update(self, tau_ext_nm: np.ndarray) -> None:
         """Feed one control-rate sample of the external joint torques ``(n,)`` [Nm]."""
         if not self._primed:

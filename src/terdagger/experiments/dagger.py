@@ -1,6 +1,6 @@
 """TER-DAgger's data collection and its derived training sets.
 
-One round (the paper does one):
+One round (the paper does one; ``RoundConfig.rounds`` repeats it, see ``run_round``):
   1. ``collect_corrections``: roll out the base policy with the force detector; at its first alarm execution
      pauses, stiffness goes to zero and the (simulated) human corrects; the base rollout up to the alarm and the
      correction are stored as one episode of a *corrections store* (rollout rows ``source = 0``, correction rows
@@ -26,12 +26,13 @@ from pathlib import Path
 import numpy as np
 
 from terdagger.data import EpisodeStore, Source, float_key, pose_key
-from terdagger.editing import REGIONS, apply_residual, correct_trajectory, residual_samples
+from terdagger.editing import REGIONS, apply_residual, correct_trajectory, pose_residual, residual_samples
 from terdagger.experts import HumanModel, correct
 from terdagger.experts.scripted import PHASE_INSERT, PHASE_REPOSITION
 
 OBS_KEYS = ("front", "wrist", "ee_pose", "ee_wrench", "joint_pos", "joint_vel", "joint_torque")
 DAGGER_SEED0 = 200_000  # rollouts for corrections (evaluation uses 100_000+, demonstrations 0+)
+ROUND_SEED_STRIDE = 10_000  # round r's rollouts start at DAGGER_SEED0 + stride * (r - 1): new socket positions
 TRIGGERS = ("force", "oracle")
 
 
@@ -46,6 +47,7 @@ class CollectConfig:
     seed0: int = DAGGER_SEED0
     max_rollouts: int = 400
     human: HumanModel = field(default_factory=HumanModel)
+    residual: str | None = None  # round >= 2: roll out base + this residual
 
     def __post_init__(self) -> None:
         if self.trigger not in TRIGGERS:
@@ -122,12 +124,14 @@ def collect_corrections(cfg: CollectConfig, progress=None, runner=None, env=None
     from terdagger.policies import BasePolicyRunner
     from terdagger.runtime import run_policy
 
-    runner = runner or make_runner(cfg.policy, None)
+    runner = runner or make_runner(cfg.policy, cfg.residual)
     env = env or make_env_for(cfg.task, runner)
     base = runner.base.policy
     hw = tuple(env.image_hw)
     meta = {"task": cfg.task, "fps": 50, "kind": "corrections", "policy": str(cfg.policy), "trigger": cfg.trigger,
             "human": json.loads(json.dumps(asdict(cfg.human), default=str))}
+    if cfg.residual is not None:  # (absent in round 1: stores from before rounds existed stay compatible)
+        meta["residual"] = str(cfg.residual)
     store = EpisodeStore.create(cfg.out, meta=meta, image_hw=hw, exist_ok=True, extra_keys={"base_action": pose_key()})
     log_path = Path(cfg.out).with_suffix(".rollouts.jsonl")
     log = _read_log(log_path)
@@ -208,8 +212,14 @@ def _split(ep: dict, meta: dict) -> tuple[dict, dict]:
 
 def build_residual_store(corrections: str | Path, out: str | Path, n_points: int = 20,
                          regions=("pre", "transition", "human", "post")) -> EpisodeStore:
-    """Residual training samples (the paper's four regions, or a subset) from a corrections store."""
+    """Residual training samples (the paper's four regions, or a subset) from a corrections store.
+
+    In a later round the rollout ran base + the previous residual; its pre-deviation steps were right as
+    executed, so their label is the executed residual ``A_exec ⊖ Â`` (in round 1 that is the paper's 0).
+    The other regions are labelled against the base action, as in round 1.
+    """
     src = EpisodeStore.open(corrections)
+    executed_residual = bool(src.meta.get("residual"))
     meta = {"task": src.meta["task"], "fps": 50, "kind": "residual", "n_points": int(n_points),
             "regions": list(regions), "corrections": str(corrections)}
     extra = {"base_action": pose_key("base action A_hat_{t+1}"), "residual": float_key(6, "float64", "dA_{t+1}")}
@@ -225,8 +235,13 @@ def build_residual_store(corrections: str | Path, out: str | Path, n_points: int
             for k in OBS_KEYS:
                 rows[k][j] = part[k][t]
         rows["ee_pose"] = np.asarray(smp.state, dtype=np.float64)
-        rows.update(base_action=np.asarray(smp.base_action), residual=np.asarray(smp.residual),
-                    action=apply_residual(np.asarray(smp.base_action), np.asarray(smp.residual)),
+        res = np.array(smp.residual)
+        if executed_residual:
+            pre = np.asarray(smp.region) == 0
+            t = np.asarray(smp.t)[pre]
+            res[pre] = pose_residual(b["action"][t], b["base_action"][t])
+        rows.update(base_action=np.asarray(smp.base_action), residual=res,
+                    action=apply_residual(np.asarray(smp.base_action), res),
                     intervention=np.asarray(smp.region) != 0, phase=np.asarray(smp.region).astype(np.int8),
                     source=np.asarray(smp.source).astype(np.int8))
         out_store.add_episode(rows, {"correction": i, "k_star": int(smp.k_star), "start": int(smp.start)})
@@ -310,7 +325,12 @@ def train_or_resume(profile: str, policy_type: str, data: list[str], out: str | 
 
 @dataclass(frozen=True)
 class RoundConfig:
-    """One TER-DAgger round: corrections -> residual samples -> residual training -> evaluation."""
+    """TER-DAgger rounds: corrections -> residual samples -> residual training -> evaluation, ``rounds`` times.
+
+    Round 1 rolls out the base policy (the paper's single round) and lives in ``out``; round r >= 2 rolls
+    out base + round r-1's residual, lives in ``out/round_r``, and trains its residual from scratch on the
+    samples of rounds 1..r (DAgger's aggregation).
+    """
 
     task: str
     policy: str
@@ -326,10 +346,33 @@ class RoundConfig:
     eval_max_steps: int | None = None
     workers: int = 1
     human: HumanModel = field(default_factory=HumanModel)
+    rounds: int = 1
+
+    def __post_init__(self) -> None:
+        if self.rounds < 1:
+            raise ValueError(f"rounds must be >= 1, got {self.rounds}")
+
+
+def round_dir(out: str | Path, r: int) -> Path:
+    """Folder of round ``r`` (1-based): ``out`` itself for round 1, ``out/round_r`` after."""
+    return Path(out) if r == 1 else Path(out) / f"round_{r}"
 
 
 def run_round(cfg: RoundConfig, console=None) -> dict:
-    """Run (or resume) one round; returns and writes ``out/round.json``."""
+    """Run (or resume) every round of ``cfg``; each writes ``round_<tag>.json`` in its folder. Returns the
+    last round's summary, with ``rounds`` listing every round's success rate."""
+    residual, stores, history, summary = None, [], [], {}
+    for r in range(1, cfg.rounds + 1):
+        summary = _one_round(cfg, r, residual, stores, console)
+        residual = summary["residual"]
+        stores.append(summary["residual_store"])
+        history.append({"round": r, "success_rate": summary["success_rate"], "ci95": summary["ci95"],
+                        "interventions": summary["interventions"]["interventions"]})
+    summary["rounds"] = history
+    return summary
+
+
+def _one_round(cfg: RoundConfig, r: int, residual: str | None, stores: list[str], console=None) -> dict:
     import time
 
     from rich.console import Console
@@ -338,17 +381,18 @@ def run_round(cfg: RoundConfig, console=None) -> dict:
     from terdagger.experiments.evaluate import evaluate_policy
 
     console = console or Console()
-    out = Path(cfg.out)
+    out = round_dir(cfg.out, r)
     out.mkdir(parents=True, exist_ok=True)
     times: dict[str, float] = {}
     t0 = time.perf_counter()
     with Progress(console=console) as prog:
         corr_path = out / "corrections.zarr"
-        bar = prog.add_task(f"corrections {cfg.task}", total=cfg.corrections)
+        bar = prog.add_task(f"round {r} corrections {cfg.task}", total=cfg.corrections)
         existing = len(EpisodeStore.open(corr_path)) if corr_path.exists() else 0
         prog.update(bar, completed=existing)
         collect_corrections(CollectConfig(cfg.task, cfg.policy, str(corr_path), cfg.corrections, "force", cfg.threshold,
-                                          human=cfg.human), progress=lambda: prog.advance(bar))
+                                          seed0=DAGGER_SEED0 + ROUND_SEED_STRIDE * (r - 1), human=cfg.human,
+                                          residual=residual), progress=lambda: prog.advance(bar))
     times["corrections_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     tag = f"n{cfg.n_points}_" + "-".join(cfg.regions)
@@ -357,21 +401,23 @@ def run_round(cfg: RoundConfig, console=None) -> dict:
         build_residual_store(corr_path, res_store, cfg.n_points, cfg.regions)
     times["residual_data_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    res_ckpt = train_or_resume(cfg.profile, "residual", [str(res_store)], out / f"residual_{tag}",
+    data = [*stores, str(res_store)]
+    res_ckpt = train_or_resume(cfg.profile, "residual", data, out / f"residual_{tag}",
                                epochs=cfg.residual_epochs, overrides=cfg.residual_overrides)
     times["residual_train_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     with Progress(console=console) as prog:
-        bar = prog.add_task(f"evaluate base + residual ({cfg.task})", total=cfg.eval_episodes)
+        bar = prog.add_task(f"round {r}: evaluate base + residual ({cfg.task})", total=cfg.eval_episodes)
         ev = evaluate_policy(cfg.task, cfg.policy, res_ckpt, cfg.eval_episodes, workers=cfg.workers,
                              progress=lambda: prog.advance(bar), max_steps=cfg.eval_max_steps)
     times["eval_s"] = time.perf_counter() - t0
-    summary = {"task": cfg.task, "policy": cfg.policy, "residual": str(res_ckpt), "n_points": cfg.n_points,
-               "regions": list(cfg.regions), "success_rate": ev.rate, "ci95": list(ev.ci95),
+    summary = {"task": cfg.task, "round": r, "policy": cfg.policy, "rollout_residual": residual,
+               "residual": str(res_ckpt), "residual_store": str(res_store), "residual_data": data,
+               "n_points": cfg.n_points, "regions": list(cfg.regions), "success_rate": ev.rate, "ci95": list(ev.ci95),
                "interventions": rollout_stats(corr_path), "eval": ev.to_json(), "stage_seconds": times}
     (out / f"round_{tag}.json").write_text(json.dumps(summary, indent=1))
     lo, hi = ev.ci95
-    console.print(f"TER-DAgger {cfg.task}: base + residual success {100 * ev.rate:.0f} % "
+    console.print(f"TER-DAgger {cfg.task} round {r}: base + residual success {100 * ev.rate:.0f} % "
                   f"[{100 * lo:.0f}, {100 * hi:.0f}] over {cfg.eval_episodes} trials; interventions "
                   f"{summary['interventions']}")
     return summary

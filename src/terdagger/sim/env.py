@@ -83,6 +83,7 @@ class InsertionEnv(gym.Env):
         m = self.model
         self._plug_body = m.body("plug").id
         self._socket_mocap = m.body_mocapid[m.body("socket").id]
+        self._socket_body = m.body("socket").id
         self._tip_site = m.site("plug_tip").id
         self._plug_geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] == self._plug_body}
         self._nominal = {
@@ -174,7 +175,7 @@ class InsertionEnv(gym.Env):
                 self._max_pen = max(self._max_pen, self._penetration())
         self._steps += 1
         obs = self._observation()
-        depth, _ = self._insertion()
+        depth, lateral = self._insertion()
         force = float(np.linalg.norm(obs["ee_wrench"][:3]))
         self._jam_count = self._jam_count + 1 if force > self.task.jam_force_n else 0
         termination = None
@@ -186,7 +187,7 @@ class InsertionEnv(gym.Env):
             termination = "jam"
         elif self._steps >= self.max_steps:
             termination = "timeout"
-        info = self._info(termination, report.clipped)
+        info = self._info(termination, report.clipped, (depth, lateral))
         reward = 1.0 if termination == "success" else 0.0
         terminated = termination in ("success", "jam", "fault")
         truncated = termination == "timeout"
@@ -216,7 +217,11 @@ class InsertionEnv(gym.Env):
 
     def _insertion(self) -> tuple[float, float]:
         """(depth of the plug tip below the socket top [m], lateral error in the socket plane [m])."""
-        rel = quat_rotate(quat_conj(self.socket_pose[3:]), self.plug_tip_pose()[:3] - self.socket_pose[:3])
+        # p_socket_tip = R_world_socket^T (p_world_tip - p_world_socket); the socket is a mocap body, so its
+        # rotation matrix is MuJoCo's (mj_forward at reset), no quaternion maths per step
+        d = self.robot.data
+        R_world_socket = d.xmat[self._socket_body].reshape(3, 3)
+        rel = R_world_socket.T @ (d.site_xpos[self._tip_site] - self.socket_pose[:3])
         return float(-rel[2]), float(np.hypot(rel[0], rel[1]))
 
     def target_tcp_pose(self, depth_m: float = 0.0) -> np.ndarray:
@@ -260,8 +265,8 @@ class InsertionEnv(gym.Env):
         d = self.robot.data
         return max(0.0, -float(d.contact.dist.min())) if d.ncon else 0.0
 
-    def _info(self, termination: str | None, clipped: bool) -> dict:
-        depth, lateral = self._insertion()
+    def _info(self, termination: str | None, clipped: bool, insertion: tuple[float, float] | None = None) -> dict:
+        depth, lateral = self._insertion() if insertion is None else insertion
         return {
             "success": termination == "success",
             "termination": termination,

@@ -5,6 +5,9 @@ One control step (1 ms):
     tau_ext  <- contact-only joint torques (last solver result) -> joint-torque sensor -> estimator filter
     tau      <- controller.compute(q, dq, x, x_dot, J, qfrc_bias)
     mj_step2                       constraint solve and integration with ctrl = tau
+The middle two lines run as one compiled call (``terdagger.sim._step``) whenever nothing unusual is going
+on (no hand, no active joint limit, no joint friction, controller running): same functions, same results,
+about half the overhead over a bare ``mj_step``.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from terdagger.control._kernel import pose_from_site, within_open_range
 from terdagger.control import CartesianImpedanceController, ImpedanceGains, SafetyLimits, TargetReport, WrenchEstimator
 from terdagger.geometry import validate_pose
 from terdagger.robots.base import Robot, RobotState
+from terdagger.sim._step import STATUS_OUTSIDE_RANGE, pack_constants, sense_and_control
 from terdagger.sim.sensors import JointTorqueSensor
 
 N_ARM = 7
@@ -39,7 +43,6 @@ class SimRobot(Robot):
         self.data = mujoco.MjData(model)
         self.control_dt_s = float(model.opt.timestep)
         self.controller = CartesianImpedanceController(gains, limits, q_nullspace=q_nullspace, dt_s=self.control_dt_s)
-        self.sensor = torque_sensor
         self.estimator = WrenchEstimator(N_ARM, self.control_dt_s, filter_hz)
         self.tcp_site = model.site("tcp").id
         self.quat_ref = np.array([0.0, 1.0, 0.0, 0.0]) if quat_ref is None else np.asarray(quat_ref, dtype=float)
@@ -58,7 +61,22 @@ class SimRobot(Robot):
         self._qfrc_hand = np.zeros(model.nv)
         self._q_lo, self._q_hi = model.jnt_range[:N_ARM, 0].copy(), model.jnt_range[:N_ARM, 1].copy()
         self._has_dof_friction = bool(np.any(model.dof_frictionloss > 0))
+        self._tau_reading = np.zeros(N_ARM)
+        self._no_noise = np.zeros((2, 1, N_ARM))
+        self._no_bias = np.zeros(N_ARM)
+        self.sensor = torque_sensor  # sets the fused step's constants
         self._bind_views()
+
+    @property
+    def sensor(self) -> JointTorqueSensor | None:
+        """The joint-torque sensor model between the contact torques and the estimator (None: ideal)."""
+        return self._sensor
+
+    @sensor.setter
+    def sensor(self, sensor: JointTorqueSensor | None) -> None:
+        self._sensor = sensor
+        params = (0.0, 0.0, 0.0) if sensor is None else (sensor.noise_std_nm, sensor.drift_nm, sensor.bias_max_nm)
+        self._consts = pack_constants(self.quat_ref, self._q_lo, self._q_hi, *params, self.estimator.alpha)
 
     def _bind_views(self) -> None:
         """Cache numpy views of fixed-size MjData fields (their buffers never move) for the 1 kHz loop."""
@@ -162,6 +180,10 @@ class SimRobot(Robot):
         m, d = self.model, self.data
         mujoco.mj_step1(m, d)
         mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self.tcp_site)
+        if self.hand is None and not self._has_dof_friction and self.estimator.primed and self.controller.ready_for_kernel:
+            if self._fused_sense_and_control():
+                mujoco.mj_step2(m, d)
+                return
         pose = self._tcp_pose_into(self._pose)
         tau_ext = self.contact_joint_torques()
         if self.hand is not None:
@@ -171,6 +193,23 @@ class SimRobot(Robot):
         self.estimator.update(tau_ext)
         self._ctrl[:] = self.controller.compute(self._qpos, self._qvel, pose, self._J, self._bias)
         mujoco.mj_step2(m, d)
+
+    def _fused_sense_and_control(self) -> bool:
+        """The sensing and control of this step as one compiled call; False (nothing done) if a joint limit
+        may be active, so the general path sums the contact rows instead."""
+        sensor = self._sensor
+        noise, k = (self._no_noise, 0) if sensor is None else sensor.next_noise()
+        buf, null_proj = self.controller.kernel_buffers
+        status = sense_and_control(self._qpos, self._qvel, self._bias, self._qfrc_constraint, self._tcp_xpos,
+                                   self._tcp_xmat, self._J, self._consts, self._no_bias if sensor is None else
+                                   sensor.bias_nm, noise, k, self._tau_reading, self.estimator.tau_filtered_nm,
+                                   buf, null_proj, self._pose)
+        if status == STATUS_OUTSIDE_RANGE:
+            if sensor is not None:
+                sensor.unread()
+            return False
+        self._ctrl[:] = self.controller.on_status(status, self._qvel, self._bias)
+        return True
 
     def run(self, duration_s: float) -> None:
         for _ in range(int(round(duration_s / self.control_dt_s))):

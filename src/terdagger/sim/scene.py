@@ -28,6 +28,7 @@ from terdagger.sim.tasks import Hole, TaskSpec
 
 CONTACT_SOLREF = (0.004, 1.0)
 CONTACT_FRICTION = (0.3, 0.005, 0.0001)
+SOCKET_COLLISION_GROUP = 5  # geom group of the socket's collision boxes: never drawn by terdagger.sim.render
 WALL_M = 0.003  # radial thickness of the hole walls beyond the chamfer
 HAND_MOUNT_Z_M = 0.0584  # where the fingers were mounted on the Franka hand, along the hand's z axis
 ARM_JOINTS = tuple(f"fr3_joint{i}" for i in range(1, 8))
@@ -159,6 +160,34 @@ def socket_boxes(task: TaskSpec) -> list[Box]:
     return boxes
 
 
+def boxes_mesh(boxes: list[Box]) -> tuple[np.ndarray, np.ndarray]:
+    """One triangle mesh of all ``boxes`` (vertices (V, 3), faces (F, 3)), for drawing the socket in one call.
+
+    Each box face gets its own 4 vertices, wound counter-clockwise seen from outside, so the normals stay
+    flat. Software OpenGL (llvmpipe) pays ~25 us per drawn geom: the socket's 20-100 boxes drawn one by one
+    were most of the render time; as one mesh they cost one draw.
+    """
+    from terdagger.geometry import quat_to_mat
+
+    verts, faces = [], []
+    for b in boxes:
+        R = quat_to_mat(b.quat)
+        for a in range(3):
+            u, v = (a + 1) % 3, (a + 2) % 3
+            for sgn in (1.0, -1.0):
+                corners = []
+                for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
+                    c = np.zeros(3)
+                    c[a], c[u], c[v] = sgn, su, sv
+                    corners.append(b.pos + R @ (c * b.half))
+                if sgn < 0:
+                    corners.reverse()
+                k = len(verts)
+                verts += corners
+                faces += [(k, k + 1, k + 2), (k, k + 2, k + 3)]
+    return np.array(verts), np.array(faces, dtype=np.int32)
+
+
 def plug_tip_z_hand(task: TaskSpec) -> float:
     """Distance of the plug tip from the hand origin along the hand's z axis [m]."""
     return HAND_MOUNT_Z_M + 2 * task.carrier_half_m[2] + task.plug_length_m
@@ -218,12 +247,20 @@ def build_model(task: TaskSpec, joint_friction: bool = False) -> mujoco.MjModel:
     )
 
     # socket: a mocap body so its pose can be set per episode without free joints
+    # the boxes collide but are not drawn (group 5); one mesh of the same boxes is drawn and never collides
     sock = world.add_body(name="socket", pos=[task.socket_x_m, 0.0, task.socket_height_m], mocap=True)
-    for i, b in enumerate(socket_boxes(task)):
+    boxes = socket_boxes(task)
+    for i, b in enumerate(boxes):
         sock.add_geom(
             name=f"socket_{i}", type=mujoco.mjtGeom.mjGEOM_BOX, size=b.half, pos=b.pos, quat=b.quat,
-            material="socket_mat", solref=CONTACT_SOLREF, friction=CONTACT_FRICTION, margin=0.0, gap=0.0, group=0,
+            material="socket_mat", solref=CONTACT_SOLREF, friction=CONTACT_FRICTION, margin=0.0, gap=0.0,
+            group=SOCKET_COLLISION_GROUP,
         )
+    verts, faces = boxes_mesh(boxes)
+    spec.add_mesh(name="socket_visual", uservert=verts.ravel().tolist(), userface=faces.ravel().tolist(),
+                  inertia=mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL)
+    sock.add_geom(name="socket_visual", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="socket_visual",
+                  material="socket_mat", contype=0, conaffinity=0, density=0.0, group=0)
     sock.add_site(name="socket_target", pos=[0, 0, 0], size=[0.001, 0.001, 0.001], group=4)
 
     # plug, rigidly on the hand; the 'plug' body can be offset per episode (mounting offset knob)

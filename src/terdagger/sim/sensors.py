@@ -36,14 +36,23 @@ class JointTorqueSensor:
         self._noise = np.zeros((2, _BLOCK, n))
         self._k = _BLOCK
 
-    def read(self, tau_true_nm: np.ndarray) -> np.ndarray:
-        """The reading ``(n,)`` for one step (a buffer reused by the next call)."""
+    def next_noise(self) -> tuple[np.ndarray, int]:
+        """The noise block ``(2, block, n)`` [white, walk] and the index of this step's row in it."""
         if self._k >= _BLOCK:
             self._noise = self.rng.standard_normal((2, _BLOCK, self.n))
             self._k = 0
         k = self._k
         self._k += 1
-        _torque_sensor_step(tau_true_nm, self.bias_nm, self._noise[0, k], self._noise[1, k], self.noise_std_nm,
+        return self._noise, k
+
+    def unread(self) -> None:
+        """Give back the noise row of the last :meth:`next_noise` (the step was not taken)."""
+        self._k -= 1
+
+    def read(self, tau_true_nm: np.ndarray) -> np.ndarray:
+        """The reading ``(n,)`` for one step (a buffer reused by the next call)."""
+        noise, k = self.next_noise()
+        _torque_sensor_step(tau_true_nm, self.bias_nm, noise[0, k], noise[1, k], self.noise_std_nm,
                             self.drift_nm, self.bias_max_nm, self._out)
         return self._out
 
