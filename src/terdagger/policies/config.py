@@ -161,7 +161,10 @@ class ResidualConfig:
     dim_feedforward: int = 1024
     n_layers: int = 2
     dropout: float = 0.1
-    max_dp_m: float = 0.005  # run-time bound on |dp| [m]
+    # run-time bound on |dp| [m]. Not in the paper (which bounds nothing); a safety limit sized to the
+    # corrections humans demonstrate: in the cpu usb round, 29 % of the residual labels exceed 5 mm, 2.6 %
+    # exceed 30 mm (the base policy misses by centimetres), so 5 mm made large errors uncorrectable.
+    max_dp_m: float = 0.03
     max_dr_rad: float = 0.05  # run-time bound on |dr| [rad]
 
     def __post_init__(self) -> None:
