@@ -228,3 +228,18 @@ def test_cli_main_trains_and_reports_usage_errors(data, tmp_path, capsys):
     assert exc.value.code == 2 and "--resume" in capsys.readouterr().err
     assert main([*argv[:8], "2", "--no-progress", "--threads", "1", "--resume"]) == 0  # architecture from last.pt
     assert load_policy(tmp_path / "cli" / "last.pt").meta["epoch"] == 2
+
+
+def test_resume_after_a_kill_past_the_checkpoint_keeps_each_epoch_once(data, tmp_path):
+    """A run killed after its last checkpoint logged epochs it will redo: the resumed metrics.csv has
+    each epoch exactly once (the redone rows), and a cut last line is dropped."""
+    out = tmp_path / "run"
+    train(tiny_train_config("act", [data["chunk"]], out, epochs=2))
+    with (out / "metrics.csv").open() as f:
+        lines = f.read().splitlines()
+    # as if the killed run had logged epochs 3 and 4 past its checkpoint at 2, the last line cut short
+    ghost = [lines[-1].replace("2,", "3,", 1), lines[-1].replace("2,", "4,", 1)[:7]]
+    (out / "metrics.csv").write_text("\n".join(lines + ghost) + "\n")
+    train(tiny_train_config("act", [data["chunk"]], out, epochs=4, resume=True))
+    rows = list(csv.DictReader((out / "metrics.csv").open()))
+    assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4]

@@ -184,6 +184,8 @@ def train(config: TrainConfig) -> Path:
     if not config.resume:
         _write_json(out / "train_config.json", config.to_json())
     metrics_path = out / "metrics.csv"
+    if config.resume:
+        _rewind_metrics(metrics_path, start_epoch)
     val_plan = val_ds.fixed_plan(config.val_starts_per_episode) if val_ds is not None else []
 
     n_items = len(_epoch_plan(train_ds, config, 0))
@@ -248,6 +250,31 @@ def _meta(config: TrainConfig, epoch: int, step: int, train: dict[str, float], v
         "train_losses": train, "val_losses": val, "terdagger_version": terdagger.__version__,
         "torch_version": str(torch.__version__), "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
+
+
+def _rewind_metrics(path: Path, epoch: int) -> None:
+    """Before resuming from ``epoch``: drop the rows of epochs after it (the killed run got past its last
+    checkpoint) and keep one row per epoch (the last), so metrics.csv has each epoch once. Atomic."""
+    if not path.is_file() or path.stat().st_size == 0:
+        return
+    with path.open(newline="") as f:
+        rows = list(csv.reader(f))
+    header, body = rows[0], rows[1:]
+    col = header.index("epoch")
+    last: dict[int, list[str]] = {}
+    for r in body:
+        try:
+            e = int(r[col])
+        except (ValueError, IndexError):  # a line cut by a crash
+            continue
+        if e <= epoch:
+            last[e] = r
+    tmp = path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(last[e] for e in sorted(last))
+    tmp.replace(path)
 
 
 def _append_metrics(path: Path, row: dict[str, Any]) -> None:
