@@ -302,7 +302,8 @@ def plot_table1(summary: dict, path: Path) -> Path:
     ax.set_xticks(x + w * (len(tasks) - 1) / 2, METHODS, fontsize=8)
     ax.set_ylabel("success [%]")
     ax.set_ylim(0, 105)
-    ax.legend(fontsize=7)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
     ax.set_title(f"Table 1 (simulation), {summary['profile']} profile, 95 % Wilson intervals"
                  + ("" if summary.get("complete", True) else " (partial)"), fontsize=9)
     fig.tight_layout()
@@ -315,9 +316,13 @@ def _pct(rate) -> str:
     return "–" if rate is None else f"{100 * rate:.0f} %"
 
 
+def _with_paper(rate, paper) -> str:
+    return _pct(rate) + ("" if paper is None else f" ({100 * paper:.0f} %)")
+
+
 def report_markdown(summary: dict, res_dir: Path) -> str:
     L = [f"# TER-DAgger reproduction ({summary['profile']} profile)", "",
-         "Success rates over the evaluation trials (95 % Wilson interval); the paper's number in brackets.", ""]
+         "Success rates over the evaluation trials [95 % Wilson interval]; the paper's number in parentheses.", ""]
     if not summary.get("complete", True):
         L += ["**Partial report**: cells marked – are stages not finished yet (rerun `terdagger reproduce`).", ""]
     tasks = list(summary["table1"])
@@ -335,19 +340,26 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
     L += ["", "![Table 1](table1.png)", "", "## Table 4", "", "| method | " + " | ".join(tasks) + " |",
           "|---|" + "---|" * len(tasks)]
     for m in ("ACT", "Base"):
-        L.append(f"| {m} | " + " | ".join(_pct(summary['table4'][t][m]) for t in tasks) + " |")
-    for name in ("table5", "table6"):
+        L.append(f"| {m} | " + " | ".join(_with_paper(summary['table4'][t][m], summary["paper"]["table4"].get(t, {}).get(m))
+                                           for t in tasks) + " |")
+    for name, title in (("table5", "Table 5: residual training samples"), ("table6", "Table 6: n_points")):
         for t, rows in summary[name].items():
-            L += ["", f"## {name.capitalize()} ({t})", "", "| variant | success |", "|---|---|"]
-            L += [f"| {k} | {_pct(v)} |" for k, v in rows.items()]
+            paper = summary["paper"][name].get(t, {})
+            L += ["", f"## {title} ({t})", "", "| variant | success |", "|---|---|"]
+            L += [f"| {k} | {_with_paper(v, paper.get(k, paper.get(str(k))))} |" for k, v in rows.items()]
     L += ["", "## Detection (precision / recall at 100 % recall threshold)", ""]
     for t, d in summary["detection"].items():
         L.append(f"- {t}: " + ", ".join(f"{k} {100 * v['precision']:.0f}/{100 * v['recall']:.0f}"
                                        for k, v in d.items() if isinstance(v, dict)) + (f" ({d['note']})" if "note" in d else ""))
-    L += ["", "## Interventions", ""]
+    L += ["", "## Interventions (collection of the 50 corrections)", "",
+          "False alarms are judged from the privileged state at the alarm (plug still laterally inside the capture "
+          "range and not inserted): a proxy, not a counterfactual replay.", "",
+          "| task | method | rollouts | interventions | successful corrections | false alarms | "
+          "no-alarm successes | no-alarm failures |", "|---|---|---|---|---|---|---|---|"]
     for t, d in summary["interventions"].items():
-        for m, s in d.items():
-            L.append(f"- {t} {m}: {s}")
+        for m, st in d.items():
+            L.append(f"| {t} | {m} | {st['rollouts']} | {st['interventions']} | {st['successful_corrections']} | "
+                     f"{st['oracle_false_alarms']} | {st['no_alarm_success']} | {st['no_alarm_failure']} |")
     L += ["", "## Stage wall times [s]", "", "| stage | seconds |", "|---|---|"]
     L += [f"| {k} | {v:.0f} |" for k, v in summary["stage_seconds"].items()]
     return "\n".join(L) + "\n"
