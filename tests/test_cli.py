@@ -102,3 +102,11 @@ def test_demo_writes_videos_and_success_figure(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["episodes"]["usb"]["success"]
     assert summary["expert_success"]["usb"]["rate"] == 1.0
+
+
+def test_top_level_help_lists_train_without_importing_torch():
+    """`terdagger --help` stays fast: the train parser (torch, policies) is built only for `train`."""
+    code = ("import sys; from terdagger.cli import build_parser; h = build_parser(full_train=False).format_help(); "
+            "assert 'train' in h, h; assert 'torch' not in sys.modules, 'torch imported'")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr

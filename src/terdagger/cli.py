@@ -146,7 +146,9 @@ def _rollout_args(p: argparse.ArgumentParser, policy_help: str) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="cap episodes at this many steps (tests)")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(full_train: bool = True) -> argparse.ArgumentParser:
+    """The whole CLI. ``full_train=False`` lists ``train`` without building its parser, whose imports
+    (torch and the policies) take seconds: ``main`` builds it only when ``train`` is the command."""
     p = argparse.ArgumentParser(
         prog="terdagger",
         description="TER-DAgger: force-aware residual DAgger for precision insertion on a Franka FR3 (MuJoCo or real).",
@@ -200,7 +202,8 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--stride", type=int, default=5, help="steps between KL / reconstruction evaluations")
     de.set_defaults(func=_cmd_detect_eval)
 
-    dg = sub.add_parser("dagger", help="one TER-DAgger round: corrections, residual data, residual, evaluation",
+    dg = sub.add_parser("dagger", help="TER-DAgger rounds (default 1): corrections, residual data, residual, "
+                                       "evaluation",
                         description="Roll out the base policy with the force detector until N corrections are "
                                     "collected (the simulated human corrects at zero stiffness), edit the "
                                     "trajectories into four-region residual samples, train the residual policy "
@@ -256,6 +259,10 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("tasks", help="list the registered tasks")
     t.set_defaults(func=_cmd_tasks)
 
+    if not full_train:
+        tp = sub.add_parser("train", help="train a policy (act, filic, base, residual); see terdagger train --help")
+        tp.set_defaults(func=lambda args: build_parser().parse_args(["train", "--help"]))
+        return p
     for module, fn in (("terdagger.training.cli", "add_train_parser"),):
         try:
             mod = __import__(module, fromlist=[fn])
@@ -270,7 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from terdagger.data.schema import StoreError
 
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser(full_train="train" in argv)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
