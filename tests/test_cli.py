@@ -110,3 +110,10 @@ def test_top_level_help_lists_train_without_importing_torch():
             "assert 'train' in h, h; assert 'torch' not in sys.modules, 'torch imported'")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
+
+
+def test_reproduce_ablations_part_before_the_corrections_says_what_to_run_first(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "terdagger.cli", "reproduce", "--tasks", "usb", "--ablation-tasks", "usb",
+                          "--part", "ablations", "--work", str(tmp_path / "w"), "--results", str(tmp_path / "r")],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2 and "--part main" in res.stderr, res.stderr[-2000:]

@@ -71,3 +71,17 @@ def test_items_per_epoch_rejects_nonsense(bad):
         make_train_config("cpu", "residual", ["x.zarr"], "out", items_per_epoch=bad)
 
 
+
+
+def test_parts_split_the_stages_between_two_processes():
+    from terdagger.experiments.reproduce import ReproduceConfig, _is_ablation_stage
+
+    ablation = ["two_pin/ter/data/n20_pre-transition", "two_pin/ter/train/n10_pre-transition-human-post",
+                "two_pin/eval/TER[pre-post,N=20]"]
+    main = ["two_pin/ter/data/n20_pre-transition-human-post", "two_pin/ter/train/n20_pre-transition-human-post",
+            "two_pin/eval/TER-DAgger", "two_pin/eval/Base", "two_pin/train/base", "two_pin/ter/corrections",
+            "two_pin/hg/train", "two_pin/videos"]
+    assert all(_is_ablation_stage(n) for n in ablation)
+    assert not any(_is_ablation_stage(n) for n in main)
+    with pytest.raises(ValueError, match="part"):
+        ReproduceConfig(part="half")

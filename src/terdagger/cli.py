@@ -114,7 +114,7 @@ def _cmd_reproduce(args) -> int:
                               args.corrections, args.trials, args.detect_episodes, tuple(args.ablation_tasks),
                               workers=args.workers, backend=args.backend, image_hw=args.image_size, epochs=epochs,
                               overrides=overrides, max_steps=args.max_steps, videos=not args.no_videos,
-                              report_only=args.report_only))
+                              report_only=args.report_only, part=args.part))
     return 0
 
 
@@ -252,6 +252,9 @@ def build_parser(full_train: bool = True) -> argparse.ArgumentParser:
                     metavar="TYPE.KEY=VALUE", help="override a policy config field, e.g. base.d_model=128")
     rp.add_argument("--max-steps", type=int, default=None, help="cap evaluation rollouts (tests)")
     rp.add_argument("--no-videos", action="store_true")
+    rp.add_argument("--part", choices=["all", "main", "ablations"], default="all",
+                    help="all stages (default); main: all but the Table 5 / 6 residuals; ablations: only those "
+                         "(needs main's corrections): two processes, one per part, use two cores on one task")
     rp.add_argument("--report-only", action="store_true",
                     help="run nothing: write the report from the stages finished so far (e.g. while a run goes on)")
     rp.set_defaults(func=_cmd_reproduce)

@@ -72,6 +72,22 @@ class ReproduceConfig:
     videos: bool = True
     threads: int = 1  # torch threads for training (on a shared 2-core CPU one thread is faster than two)
     report_only: bool = False  # run no stage; report the finished ones
+    part: str = "all"  # "main": all but the Table 5 / 6 residuals; "ablations": only those (see PARTS)
+
+    def __post_init__(self) -> None:
+        if self.part not in PARTS:
+            raise ValueError(f"unknown part {self.part!r}; valid: {', '.join(PARTS)}")
+
+
+PARTS = ("all", "main", "ablations")
+
+
+def _is_ablation_stage(name: str) -> bool:
+    """The Table 5 / 6 stages: residual data, training and evaluation of every variant but the full one."""
+    full = f"n20_{'-'.join(('pre', 'transition', 'human', 'post'))}"
+    if "/ter/data/" in name or "/ter/train/" in name:
+        return not name.endswith(full)
+    return "/eval/TER[" in name
 
 
 class Ledger:
@@ -147,7 +163,9 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
     ov = cfg.overrides
 
     def stage(name, fn):
-        if cfg.report_only:
+        mine = {"all": True, "main": not _is_ablation_stage(name), "ablations": _is_ablation_stage(name)}[cfg.part]
+        if cfg.report_only or not mine:  # another process's stage: what the ledger on disk says (None if not done)
+            ledger.data = ledger._read()
             return ledger.data.get(name, {}).get("output")
         console.log(f"stage {name}")
         return ledger.run(name, fn)
@@ -213,6 +231,9 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
                                                                      init=ckpt["base"], finetune=True)))
         evaluated("Retrain", stage(f"{task}/retrain/train", lambda: train("base", [demos, corrected], T / "retrain")))
         # Tables 5 and 6: the residual from every region subset, and from other n_points
+        if task in cfg.ablation_tasks and cfg.part == "ablations" and corr is None:
+            raise ValueError(f"{task}: the ablation residuals need the TER-DAgger corrections, which are not done "
+                               f"yet: run the main part (--part main) until the stage {task}/ter/corrections is finished")
         if task in cfg.ablation_tasks:
             variants = [(s, 20) for s in region_subsets() if s != ("pre",) and len(s) < 4]
             variants += [(FULL, n) for n in cfg.n_points if n != 20]
