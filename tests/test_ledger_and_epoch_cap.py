@@ -85,3 +85,10 @@ def test_parts_split_the_stages_between_two_processes():
     assert not any(_is_ablation_stage(n) for n in main)
     with pytest.raises(ValueError, match="part"):
         ReproduceConfig(part="half")
+
+
+def test_a_stage_finished_by_another_process_meanwhile_is_not_rerun(tmp_path):
+    path = tmp_path / "stages.json"
+    mine, other = Ledger(path), Ledger(path)  # both opened before either finished anything
+    other.run("b", lambda: "theirs")
+    assert mine.run("b", lambda: pytest.fail("rerun of a finished stage")) == "theirs"

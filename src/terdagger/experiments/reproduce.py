@@ -106,6 +106,7 @@ class Ledger:
         return json.loads(self.path.read_text()) if self.path.exists() else {}
 
     def run(self, name: str, fn):
+        self.data = self._read()  # another process may have finished it meanwhile
         if name in self.data:
             return self.data[name]["output"]
         t0 = time.perf_counter()
