@@ -263,8 +263,7 @@ def build_parser(full_train: bool = True) -> argparse.ArgumentParser:
     t.set_defaults(func=_cmd_tasks)
 
     if not full_train:
-        tp = sub.add_parser("train", help="train a policy (act, filic, base, residual); see terdagger train --help")
-        tp.set_defaults(func=lambda args: build_parser().parse_args(["train", "--help"]))
+        sub.add_parser("train", help="train a policy (act, filic, base, residual); see terdagger train --help")
         return p
     for module, fn in (("terdagger.training.cli", "add_train_parser"),):
         try:

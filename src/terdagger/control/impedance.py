@@ -211,8 +211,6 @@ class CartesianImpedanceController:
             self.reset(pose)
         if self.fault is None:
             status = _k.controller_step(q, dq, pose, J, bias_nm, self._buf, self._null_proj)
-            if status == _k.STATUS_OK:
-                return self._tau
             return self.on_status(status, dq, bias_nm)
         return self._fault_torque(dq, bias_nm)
 

@@ -286,6 +286,11 @@ def build_takeover_store(corrections: str | Path, out: str | Path) -> EpisodeSto
     return out_store
 
 
+def residual_tag(regions, n_points: int) -> str:
+    """Name of a residual variant's store / run: ``n20_pre-transition-human-post``."""
+    return f"n{n_points}_" + "-".join(regions)
+
+
 def region_subsets() -> list[tuple[str, ...]]:
     """Table 5's eight subsets: 'pre' always, plus every subset of transition / human / post."""
     others = REGIONS[1:]
@@ -395,7 +400,7 @@ def _one_round(cfg: RoundConfig, r: int, residual: str | None, stores: list[str]
                                           residual=residual), progress=lambda: prog.advance(bar))
     times["corrections_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    tag = f"n{cfg.n_points}_" + "-".join(cfg.regions)
+    tag = residual_tag(cfg.regions, cfg.n_points)
     res_store = out / f"residual_{tag}.zarr"
     if not (res_store.exists() and len(EpisodeStore.open(res_store)) == cfg.corrections):
         build_residual_store(corr_path, res_store, cfg.n_points, cfg.regions)

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from terdagger.editing import REGIONS
 from terdagger.experiments.dagger import (
     CollectConfig,
     build_corrected_store,
@@ -25,6 +26,7 @@ from terdagger.experiments.dagger import (
     build_takeover_store,
     collect_corrections,
     region_subsets,
+    residual_tag,
     rollout_stats,
     train_or_resume,
 )
@@ -84,9 +86,8 @@ PARTS = ("all", "main", "ablations")
 
 def _is_ablation_stage(name: str) -> bool:
     """The Table 5 / 6 stages: residual data, training and evaluation of every variant but the full one."""
-    full = f"n20_{'-'.join(('pre', 'transition', 'human', 'post'))}"
     if "/ter/data/" in name or "/ter/train/" in name:
-        return not name.endswith(full)
+        return not name.endswith(residual_tag(FULL, 20))
     return "/eval/TER[" in name
 
 
@@ -134,7 +135,7 @@ def _subset_tag(regions) -> str:
     return "-".join(r for r in regions)
 
 
-FULL = ("pre", "transition", "human", "post")
+FULL = REGIONS  # the paper's four regions: the full TER-DAgger residual
 
 
 def reproduce(cfg: ReproduceConfig, console=None) -> dict:
@@ -209,7 +210,7 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
             task, ckpt["base"], str(T / "ter" / "corrections.zarr"), cfg.corrections, "force", threshold)).path))
 
         def residual(regions, n):
-            tag = f"n{n}_{_subset_tag(regions)}"
+            tag = residual_tag(regions, n)
             store = stage(f"{task}/ter/data/{tag}", lambda: str(
                 build_residual_store(corr, T / "ter" / f"residual_{tag}.zarr", n, regions).path))
             return stage(f"{task}/ter/train/{tag}", lambda: train("residual", [store], T / "ter" / tag))
@@ -338,8 +339,12 @@ def _pct(rate) -> str:
     return "–" if rate is None else f"{100 * rate:.0f} %"
 
 
+def _paper(rate) -> str:
+    return "" if rate is None else f" ({100 * rate:.0f} %)"
+
+
 def _with_paper(rate, paper) -> str:
-    return _pct(rate) + ("" if paper is None else f" ({100 * paper:.0f} %)")
+    return _pct(rate) + _paper(paper)
 
 
 def report_markdown(summary: dict, res_dir: Path) -> str:
@@ -357,7 +362,7 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
             if summary["table1"][t][m] is not None:
                 lo, hi = summary["ci95"][t][m]
                 ours = f"{100 * summary['table1'][t][m]:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}]"
-            cells.append(ours + (f" ({100 * paper:.0f} %)" if paper is not None else ""))
+            cells.append(ours + _paper(paper))
         L.append(f"| {m} | " + " | ".join(cells) + " |")
     L += ["", "![Table 1](table1.png)", "", "## Table 4", "", "| method | " + " | ".join(tasks) + " |",
           "|---|" + "---|" * len(tasks)]

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from terdagger.geometry import mat_to_quat
+from terdagger.geometry import mat_to_quat, quat_to_mat
 from terdagger.sim.tasks import Hole, TaskSpec
 
 CONTACT_SOLREF = (0.004, 1.0)
@@ -167,8 +167,6 @@ def boxes_mesh(boxes: list[Box]) -> tuple[np.ndarray, np.ndarray]:
     flat. Software OpenGL (llvmpipe) pays ~25 us per drawn geom: the socket's 20-100 boxes drawn one by one
     were most of the render time; as one mesh they cost one draw.
     """
-    from terdagger.geometry import quat_to_mat
-
     verts, faces = [], []
     for b in boxes:
         R = quat_to_mat(b.quat)

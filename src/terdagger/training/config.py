@@ -56,7 +56,8 @@ class TrainConfig:
         if not self.data:
             bad("data must name at least one episode store")
         object.__setattr__(self, "data", tuple(str(d) for d in self.data))
-        for name in ("epochs", "batch_size", "val_every", "checkpoint_every", "val_starts_per_episode"):
+        optional = ("items_per_epoch",) if self.items_per_epoch is not None else ()
+        for name in ("epochs", "batch_size", "val_every", "checkpoint_every", "val_starts_per_episode", *optional):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 bad(f"{name} must be an int >= 1, got {v!r}")
@@ -65,10 +66,6 @@ class TrainConfig:
                 bad(f"{name} must be > 0, got {getattr(self, name)!r}")
         if self.weight_decay < 0 or self.grad_clip_norm < 0:
             bad("weight_decay and grad_clip_norm must be >= 0")
-        if self.items_per_epoch is not None and (not isinstance(self.items_per_epoch, int)
-                                                 or isinstance(self.items_per_epoch, bool)
-                                                 or self.items_per_epoch < 1):
-            bad(f"items_per_epoch must be None or an int >= 1, got {self.items_per_epoch!r}")
         if self.sampling not in SAMPLINGS:
             bad(f"sampling must be one of {SAMPLINGS}, got {self.sampling!r}")
         if not 0.0 <= self.val_frac < 1.0:
