@@ -76,8 +76,12 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     assert all(0.0 <= v <= 1.0 for v in summary["table1"]["usb"].values())
     assert summary["interventions"]["usb"]["TER-DAgger"]["interventions"] >= 1
     assert "usb/eval/TER-DAgger" in summary["stage_seconds"]
+    outcomes = summary["outcomes"]["usb"]["TER-DAgger"]  # every trial ended one way, the residual's clips counted
+    assert sum(outcomes[k] for k in ("success", "jam", "timeout", "fault", "policy_fault")) == 1
+    assert outcomes["success"] == round(summary["table1"]["usb"]["TER-DAgger"]) and "residual_clips" in outcomes
+    assert "residual_clips" not in summary["outcomes"]["usb"]["ACT"]
     report = (tmp_path / "res" / "cpu" / "report.md").read_text()
-    assert "Table 1" in report and (tmp_path / "res" / "cpu" / "table1.png").exists()
+    assert "Table 1" in report and "How the evaluation rollouts ended" in report and (tmp_path / "res" / "cpu" / "table1.png").exists()
     assert list((tmp_path / "res" / "cpu" / "videos").glob("usb_TER-DAgger_*.mp4"))
     # a rerun finds every stage done
     t = summary["stage_seconds"]

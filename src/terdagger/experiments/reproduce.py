@@ -30,6 +30,7 @@ from terdagger.experiments.dagger import (
     rollout_stats,
     train_or_resume,
 )
+from terdagger.runtime import TERMINATIONS
 
 METHODS = ("ACT", "FILIC", "HG-DAgger", "Retrain", "Finetune", "TER-DAgger")
 SUBSET_NAMES = {
@@ -256,6 +257,7 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
                                        for n in cfg.n_points}
         summary["interventions"][task] = {m: rollout_stats(c) for m, c in (("TER-DAgger", corr), ("HG-DAgger", hg_corr))
                                           if c is not None}
+        summary.setdefault("outcomes", {})[task] = {m: _outcomes(e) for m, e in evals.items() if e is not None}
         summary.setdefault("ci95", {})[task] = {m: e["ci95"] for m, e in evals.items() if e is not None}
         summary.setdefault("seeds", {})[task] = {m: [e["seeds"][0], e["seeds"][-1]] for m, e in evals.items()
                                                  if e is not None}
@@ -269,6 +271,15 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
     (res_dir / "report.md").write_text(report_markdown(summary, res_dir))
     console.print(f"report: {res_dir / 'report.md'}" + ("" if summary["complete"] else " (partial: rerun to continue)"))
     return summary
+
+
+def _outcomes(e: dict) -> dict:
+    """How the evaluation rollouts ended: counts per termination, and the residual clips (where a residual ran)."""
+    out = {k: e["terminations"].count(k) for k in TERMINATIONS}
+    out["mean_steps"] = float(np.mean(e["steps"]))
+    if e.get("residual") is not None:
+        out["residual_clips"] = int(e.get("residual_clips", 0))
+    return out
 
 
 def _fallback_threshold(detection_json: Path) -> float:
@@ -387,6 +398,15 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
         for m, st in d.items():
             L.append(f"| {t} | {m} | {st['rollouts']} | {st['interventions']} | {st['successful_corrections']} | "
                      f"{st['oracle_false_alarms']} | {st['no_alarm_success']} | {st['no_alarm_failure']} |")
+    L += ["", "## How the evaluation rollouts ended", "",
+          "A jam is the estimated force above the task's jam limit for 0.1 s; a timeout is no insertion within the "
+          "task's step budget; clips count residual outputs cut to their bound.", "",
+          "| task | method | " + " | ".join(TERMINATIONS) + " | mean steps | residual clips |",
+          "|---|---|" + "---|" * (len(TERMINATIONS) + 2)]
+    for t, d in summary.get("outcomes", {}).items():
+        for m, o in d.items():
+            L.append(f"| {t} | {m} | " + " | ".join(str(o[k]) for k in TERMINATIONS)
+                     + f" | {o['mean_steps']:.0f} | {o.get('residual_clips', '')} |")
     L += ["", "## Stage wall times [s]", "", "| stage | seconds |", "|---|---|"]
     L += [f"| {k} | {v:.0f} |" for k, v in summary["stage_seconds"].items()]
     return "\n".join(L) + "\n"

@@ -5,6 +5,6 @@
 slots in unchanged.
 """
 
-from terdagger.runtime.rollout import Rollout, run_policy
+from terdagger.runtime.rollout import TERMINATIONS, Rollout, run_policy
 
-__all__ = ["Rollout", "run_policy"]
+__all__ = ["TERMINATIONS", "Rollout", "run_policy"]

@@ -24,6 +24,8 @@ log = logging.getLogger(__name__)
 
 LOWDIM_KEYS = ("ee_pose", "ee_wrench", "joint_pos", "joint_vel", "joint_torque")
 IMAGE_KEYS = ("front", "wrist")
+# how an episode without an intervention can end: the environment's terminations and the runner's own
+TERMINATIONS = ("success", "jam", "timeout", "fault", "policy_fault")
 
 
 @dataclass
