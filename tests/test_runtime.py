@@ -105,6 +105,16 @@ def test_evaluate_policy_counts_and_interval(tmp_path):
     lo, hi = res.ci95
     assert lo == 0.0 and 0.5 < hi < 0.9
     json.dumps(res.to_json())
+    # the final plug state: the tip in the socket frame by quaternion maths (the env uses MuJoCo's xmat)
+    from terdagger.experiments.evaluate import make_env_for, make_runner
+    from terdagger.geometry import quat_conj, quat_rotate
+
+    runner = make_runner(str(path), None)
+    r = run_policy(make_env_for("usb", runner), runner, 100_001, max_steps=5)
+    rel = quat_rotate(quat_conj(r.info["socket_pose"][3:]), r.info["plug_tip_pose"][:3] - r.info["socket_pose"][:3])
+    np.testing.assert_allclose(res.final_depth_mm[1], -1e3 * rel[2], atol=1e-6)
+    np.testing.assert_allclose(res.final_lateral_mm[1], 1e3 * np.hypot(rel[0], rel[1]), atol=1e-6)
+    assert res.final_depth_mm[1] < 0  # 0.1 s after the start the plug is still above the socket
 
 
 @pytest.mark.parametrize("k", [0, 1, 13, 45, 50])

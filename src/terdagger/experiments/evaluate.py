@@ -27,6 +27,9 @@ class EvalResult:
     terminations: list[str]
     steps: list[int]
     residual_clips: int = 0
+    # where the plug tip ended, from the simulator's privileged state (NaN where the robot gives none)
+    final_depth_mm: list[float] = field(default_factory=list)
+    final_lateral_mm: list[float] = field(default_factory=list)
     extra: dict = field(default_factory=dict)
 
     @property
@@ -40,7 +43,8 @@ class EvalResult:
     def to_json(self) -> dict:
         return {"task": self.task, "policy": self.policy, "residual": self.residual, "seeds": self.seeds,
                 "success": self.success, "terminations": self.terminations, "steps": self.steps,
-                "rate": self.rate, "ci95": list(self.ci95), "residual_clips": self.residual_clips, **self.extra}
+                "rate": self.rate, "ci95": list(self.ci95), "residual_clips": self.residual_clips,
+                "final_depth_mm": self.final_depth_mm, "final_lateral_mm": self.final_lateral_mm, **self.extra}
 
 
 _CACHE: dict = {}
@@ -69,7 +73,7 @@ def make_env_for(task: str, runner):
     return _CACHE[key]
 
 
-def _trial(args) -> tuple[int, bool, str, int, int]:
+def _trial(args) -> tuple[int, bool, str, int, int, float, float]:
     task, policy_path, residual_path, seed, threads, max_steps = args
     import torch
 
@@ -79,7 +83,8 @@ def _trial(args) -> tuple[int, bool, str, int, int]:
     runner = make_runner(policy_path, residual_path)
     env = make_env_for(task, runner)
     r = run_policy(env, runner, seed, max_steps=max_steps)
-    return seed, bool(r.success), str(r.termination), int(r.steps), int(r.residual_clips)
+    depth_mm, lateral_mm = (1e3 * float(r.info.get(k, np.nan)) for k in ("insertion_depth_m", "lateral_error_m"))
+    return seed, bool(r.success), str(r.termination), int(r.steps), int(r.residual_clips), depth_mm, lateral_mm
 
 
 def evaluate_policy(task: str, policy: str | Path, residual: str | Path | None = None, episodes: int = 50,
@@ -89,12 +94,14 @@ def evaluate_policy(task: str, policy: str | Path, residual: str | Path | None =
     jobs = [(task, str(policy), str(residual) if residual else None, seed0 + i, threads, max_steps)
             for i in range(episodes)]
     res = EvalResult(task, str(policy), str(residual) if residual else None, [], [], [], [])
-    for seed, ok, term, steps, clips in parallel_map(_trial, jobs, workers, backend):
+    for seed, ok, term, steps, clips, depth_mm, lateral_mm in parallel_map(_trial, jobs, workers, backend):
         res.seeds.append(seed)
         res.success.append(ok)
         res.terminations.append(term)
         res.steps.append(steps)
         res.residual_clips += clips
+        res.final_depth_mm.append(depth_mm)
+        res.final_lateral_mm.append(lateral_mm)
         if progress is not None:
             progress()
     return res

@@ -279,6 +279,9 @@ def _outcomes(e: dict) -> dict:
     out["mean_steps"] = float(np.mean(e["steps"]))
     if e.get("residual") is not None:
         out["residual_clips"] = int(e.get("residual_clips", 0))
+    lateral = [x for x, ok in zip(e.get("final_lateral_mm", []), e["success"]) if not ok and np.isfinite(x)]
+    if lateral:  # evaluations recorded before the final plug state was kept have none
+        out["failure_lateral_mm_median"] = float(np.median(lateral))
     return out
 
 
@@ -401,12 +404,13 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
     L += ["", "## How the evaluation rollouts ended", "",
           "A jam is the estimated force above the task's jam limit for 0.1 s; a timeout is no insertion within the "
           "task's step budget; clips count residual outputs cut to their bound.", "",
-          "| task | method | " + " | ".join(TERMINATIONS) + " | mean steps | residual clips |",
-          "|---|---|" + "---|" * (len(TERMINATIONS) + 2)]
+          "| task | method | " + " | ".join(TERMINATIONS) + " | mean steps | residual clips | "
+          "failures' median lateral error at the end [mm] |", "|---|---|" + "---|" * (len(TERMINATIONS) + 3)]
     for t, d in summary.get("outcomes", {}).items():
         for m, o in d.items():
             L.append(f"| {t} | {m} | " + " | ".join(str(o[k]) for k in TERMINATIONS)
-                     + f" | {o['mean_steps']:.0f} | {o.get('residual_clips', '')} |")
+                     + f" | {o['mean_steps']:.0f} | {o.get('residual_clips', '')} | "
+                     + (f"{o['failure_lateral_mm_median']:.1f} |" if "failure_lateral_mm_median" in o else " |"))
     L += ["", "## Stage wall times [s]", "", "| stage | seconds |", "|---|---|"]
     L += [f"| {k} | {v:.0f} |" for k, v in summary["stage_seconds"].items()]
     return "\n".join(L) + "\n"
