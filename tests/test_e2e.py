@@ -74,6 +74,7 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     summary = json.loads((tmp_path / "res" / "cpu" / "summary.json").read_text())
     assert set(summary["table1"]["usb"]) == {"ACT", "FILIC", "HG-DAgger", "Retrain", "Finetune", "TER-DAgger"}
     assert all(0.0 <= v <= 1.0 for v in summary["table1"]["usb"].values())
+    assert 0.0 <= summary["supplementary"]["usb"]["HG-DAgger (aggregated)"] <= 1.0
     assert summary["interventions"]["usb"]["TER-DAgger"]["interventions"] >= 1
     assert "usb/eval/TER-DAgger" in summary["stage_seconds"]
     outcomes = summary["outcomes"]["usb"]["TER-DAgger"]  # every trial ended one way, the residual's clips counted

@@ -33,6 +33,8 @@ from terdagger.experiments.dagger import (
 from terdagger.runtime import TERMINATIONS
 
 METHODS = ("ACT", "FILIC", "HG-DAgger", "Retrain", "Finetune", "TER-DAgger")
+HG_AGGREGATED = "HG-DAgger (aggregated)"
+SUPPLEMENTARY = (HG_AGGREGATED,)
 SUBSET_NAMES = {
     ("pre", "transition"): "Transition",
     ("pre", "human"): "Demonstration",
@@ -233,6 +235,10 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
         evaluated("HG-DAgger", stage(f"{task}/hg/train", lambda: train("base", [takeover], T / "hg" / "base",
                                                                      init=ckpt["base"], finetune=True)))
         evaluated("Retrain", stage(f"{task}/retrain/train", lambda: train("base", [demos, corrected], T / "retrain")))
+        # supplementary: HG-DAgger as Kelly et al. aggregate, the takeovers added to the 100 demonstrations (the
+        # row above fine-tunes on the takeovers alone, as the paper describes it)
+        evaluated(HG_AGGREGATED, stage(f"{task}/hg/train_aggregated", lambda: train(
+            "base", [demos, takeover], T / "hg" / "aggregated", init=ckpt["base"], finetune=True)))
         # Tables 5 and 6: the residual from every region subset, and from other n_points
         if task in cfg.ablation_tasks and cfg.part == "ablations" and corr is None:
             raise ValueError(f"{task}: the ablation residuals need the TER-DAgger corrections, which are not done "
@@ -248,6 +254,7 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
 
         summary["table1"][task] = {m: rate(m) for m in METHODS}
         summary["table4"][task] = {"ACT": rate("ACT"), "Base": rate("Base")}
+        summary.setdefault("supplementary", {})[task] = {m: rate(m) for m in SUPPLEMENTARY}
         if task in cfg.ablation_tasks:
             t5 = {"Base Policy": rate("Base")}
             for regions, name in SUBSET_NAMES.items():
@@ -264,7 +271,7 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
         if cfg.videos and all(evals.get(m) is not None for m in METHODS):
             stage(f"{task}/videos", lambda: _videos(task, runs, evals, res_dir / "videos", cfg.max_steps))
     summary["stage_seconds"] = ledger.seconds()
-    summary["complete"] = all(v is not None for t in ("table1", "table4", "table5", "table6")
+    summary["complete"] = all(v is not None for t in ("table1", "table4", "table5", "table6", "supplementary")
                               for rows in summary[t].values() for v in rows.values())
     (res_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     plot_table1(summary, res_dir / "table1.png")
@@ -361,6 +368,15 @@ def _with_paper(rate, paper) -> str:
     return _pct(rate) + _paper(paper)
 
 
+def _with_ci(summary: dict, task: str, method: str) -> str:
+    """``34 % [22, 48]``, or – for a method not evaluated yet."""
+    rate = summary["table1"][task].get(method, summary.get("supplementary", {}).get(task, {}).get(method))
+    if rate is None:
+        return "–"
+    lo, hi = summary["ci95"][task][method]
+    return f"{100 * rate:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
 def report_markdown(summary: dict, res_dir: Path) -> str:
     L = [f"# TER-DAgger reproduction ({summary['profile']} profile)", "",
          "Success rates over the evaluation trials [95 % Wilson interval]; the paper's number in parentheses.", ""]
@@ -371,14 +387,15 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
     for m in METHODS:
         cells = []
         for t in tasks:
-            paper = summary["paper"]["table1"].get(t, {}).get(m)
-            ours = "–"
-            if summary["table1"][t][m] is not None:
-                lo, hi = summary["ci95"][t][m]
-                ours = f"{100 * summary['table1'][t][m]:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}]"
-            cells.append(ours + _paper(paper))
+            cells.append(_with_ci(summary, t, m) + _paper(summary["paper"]["table1"].get(t, {}).get(m)))
         L.append(f"| {m} | " + " | ".join(cells) + " |")
-    L += ["", "![Table 1](table1.png)", "", "## Table 4", "", "| method | " + " | ".join(tasks) + " |",
+    L += ["", "![Table 1](table1.png)", "", "## Supplementary rows", "",
+          f"{HG_AGGREGATED}: the HG-DAgger takeovers added to the 100 demonstrations (Kelly et al.'s aggregation), "
+          "the base policy fine-tuned on both with HG-DAgger's epochs; Table 1's HG-DAgger fine-tunes on the takeovers "
+          "alone, as the paper describes it.", "", "| method | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
+    for m in SUPPLEMENTARY:
+        L.append(f"| {m} | " + " | ".join(_with_ci(summary, t, m) for t in tasks) + " |")
+    L += ["", "## Table 4", "", "| method | " + " | ".join(tasks) + " |",
           "|---|" + "---|" * len(tasks)]
     for m in ("ACT", "Base"):
         L.append(f"| {m} | " + " | ".join(_with_paper(summary['table4'][t][m], summary["paper"]["table4"].get(t, {}).get(m))
