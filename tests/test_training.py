@@ -100,9 +100,13 @@ def test_images_of_another_size_are_resized(data):
     assert ds[(0, 0)]["images"].shape == (2, *HW, 3)
 
 
-def test_train_writes_checkpoints_metrics_and_loads(data, tmp_path):
+def test_train_writes_checkpoints_metrics_and_loads(data, tmp_path, caplog):
     cfg = tiny_train_config("base", [data["chunk"], data["chunk2"]], tmp_path / "run", checkpoint_every=2)
-    last = train(cfg)
+    with caplog.at_level("INFO", logger="terdagger.training.loop"):
+        last = train(cfg)
+    # without a progress bar, each checkpoint is logged (how a log file shows a run's progress)
+    assert [r.getMessage().split(": epoch ")[1].split(",")[0] for r in caplog.records if ": epoch " in r.getMessage()] \
+        == ["2/3", "3/3"]
     assert last == tmp_path / "run" / "last.pt"
     assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir()) == ["epoch_0002.pt", "epoch_0003.pt"]
     rows = list(csv.DictReader((tmp_path / "run" / "metrics.csv").open()))

@@ -237,6 +237,10 @@ def train(config: TrainConfig) -> Path:
                 save_checkpoint(last, model, meta=meta, train_state={
                     "epoch": epoch + 1, "global_step": global_step, "optimizer": optimizer.state_dict()})
                 save_checkpoint(out / "checkpoints" / f"epoch_{epoch + 1:04d}.pt", model, meta=meta)
+                if not config.progress:  # no bar (a log file): say how far the run is at each checkpoint
+                    log.info("%s: epoch %d/%d, train loss %.4g, val loss %s, %.0f samples/s; checkpoint %s",
+                             out, epoch + 1, config.epochs, train_means.get("loss", math.nan),
+                             f"{last_val['loss']:.4g}" if "loss" in last_val else "-", row["samples_per_s"], last)
     finally:
         bar.close()
     if not last.is_file():  # epochs already done before --resume: nothing new, but say where it is
