@@ -283,7 +283,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser(full_train="train" in argv)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    logging.getLogger("terdagger").setLevel(logging.INFO)  # ours at INFO; other libraries' only from WARNING
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
