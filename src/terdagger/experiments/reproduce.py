@@ -428,6 +428,10 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
             L.append(f"| {t} | {m} | " + " | ".join(str(o[k]) for k in TERMINATIONS)
                      + f" | {o['mean_steps']:.0f} | {o.get('residual_clips', '')} | "
                      + (f"{o['failure_lateral_mm_median']:.1f} |" if "failure_lateral_mm_median" in o else " |"))
+    videos = sorted((res_dir / "videos").glob("*.mp4")) if (res_dir / "videos").is_dir() else []
+    if videos:
+        L += ["", "## Videos (front | wrist camera; one success and one failure per method)", ""]
+        L += [f"- [{v.stem}](videos/{v.name})" for v in videos]
     L += ["", "## Stage wall times [s]", "", "| stage | seconds |", "|---|---|"]
     L += [f"| {k} | {v:.0f} |" for k, v in summary["stage_seconds"].items()]
     return "\n".join(L) + "\n"
