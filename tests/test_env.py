@@ -118,3 +118,18 @@ def test_image_noise_matches_a_rolled_numpy_reference():
     assert ImageNoise(np.random.default_rng(0), 0.0, shape)(img) is img
     with pytest.raises(ValueError, match="shape"):
         noise(img[:, :8])
+
+
+def test_freeing_one_env_leaves_another_envs_images_intact():
+    """Regression: a renderer freed after another was created deleted the other's framebuffer (mjr_freeContext
+    works in the current GL context), so the surviving env's images went dark."""
+    import gc
+
+    a = InsertionEnv("two_pin", image_hw=(48, 64))
+    obs_a, _ = a.reset(seed=5)
+    b = InsertionEnv("two_pin", image_hw=(48, 64))
+    del a
+    gc.collect()
+    obs_b, _ = b.reset(seed=5)
+    for cam in ("front", "wrist"):
+        np.testing.assert_array_equal(obs_b[cam], obs_a[cam])

@@ -74,13 +74,22 @@ class CameraRenderer:
         W = self.width
         return {name: np.ascontiguousarray(img[:, i * W:(i + 1) * W]) for i, name in enumerate(self.cameras)}
 
+    def __del__(self) -> None:  # a garbage-collected renderer frees its GL objects in its own context
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: the GL library may be gone already
+            pass
+
     def render(self, data: mujoco.MjData, camera: str) -> np.ndarray:
         if camera not in self._cams:
             raise ValueError(f"camera {camera!r} is not rendered here; cameras: {', '.join(self.cameras)}")
         return self.render_all(data)[camera]
 
     def close(self) -> None:
+        # mjr_freeContext deletes GL objects by id in the *current* context: make it ours first, or freeing
+        # one renderer after another was created deletes the other's framebuffer (its images go dark)
         if self._con is not None:
+            self._gl.make_current()
             self._con.free()
             self._con = None
         if self._gl is not None:
