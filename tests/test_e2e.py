@@ -5,6 +5,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from terdagger.data import EpisodeStore
 
 CLI = [sys.executable, "-m", "terdagger.cli"]
@@ -128,3 +130,28 @@ def test_dagger_round_killed_mid_way_resumes(tmp_path):
     assert len(corr) == 3
     seeds = [corr.episode_meta(i)["seed"] for i in range(3)]
     assert len(set(seeds)) == 3  # nothing collected twice
+
+
+@pytest.mark.slow  # the nine tiny ablation residuals take a few minutes
+def test_reproduce_skips_an_ablation_variant_another_process_holds(tmp_path):
+    from terdagger.experiments.reproduce import Claim
+
+    tiny = [f"{k}.{x}" for k in ("act", "filic", "base") for x in (a for a in TINY_CHUNK if a != "--set")]
+    tiny += [f"residual.{x}" for x in (a for a in TINY if a != "--set")]
+    args = ["reproduce", "--tasks", "usb", "--ablation-tasks", "usb", "--demos", "2", "--corrections", "1",
+            "--trials", "1", "--detect-episodes", "2", "--work", str(tmp_path / "work"),
+            "--results", str(tmp_path / "res"), "--image-size", "48x64", "--max-steps", "12", "--no-videos",
+            *[v for t in tiny for v in ("--set", t)]]
+    for kind in ("act", "filic", "base", "residual", "finetune"):
+        args += ["--epochs", f"{kind}=1"]
+    with Claim(tmp_path / "work" / "cpu" / "claims", "usb-n20_pre-post") as held:  # "another process"
+        assert held.held
+        run(*args)
+    ledger = json.loads((tmp_path / "work" / "cpu" / "stages.json").read_text())
+    assert "usb/eval/TER[pre-post,N=20]" not in ledger and "usb/ter/train/n20_pre-post" not in ledger
+    assert "usb/eval/TER[pre-human,N=20]" in ledger and "usb/eval/TER[pre-transition-human-post,N=40]" in ledger
+    summary = json.loads((tmp_path / "res" / "cpu" / "summary.json").read_text())
+    assert summary["table5"]["usb"]["Post-editing"] is None and not summary["complete"]
+    run(*args)  # the claim is free now: this run does the one variant left
+    summary = json.loads((tmp_path / "res" / "cpu" / "summary.json").read_text())
+    assert summary["complete"] and 0.0 <= summary["table5"]["usb"]["Post-editing"] <= 1.0

@@ -92,3 +92,33 @@ def test_a_stage_finished_by_another_process_meanwhile_is_not_rerun(tmp_path):
     mine, other = Ledger(path), Ledger(path)  # both opened before either finished anything
     other.run("b", lambda: "theirs")
     assert mine.run("b", lambda: pytest.fail("rerun of a finished stage")) == "theirs"
+
+
+def _hold_claim(directory, name, ready, release):
+    from terdagger.experiments.reproduce import Claim
+
+    with Claim(directory, name) as c:
+        assert c.held
+        ready.set()
+        release.wait(30)
+
+
+def test_a_claim_held_by_another_process_is_skipped_and_freed_when_it_ends(tmp_path):
+    from terdagger.experiments.reproduce import Claim
+
+    ctx = mp.get_context("spawn")
+    ready, release = ctx.Event(), ctx.Event()
+    p = ctx.Process(target=_hold_claim, args=(tmp_path, "two_pin-n20_pre-post", ready, release))
+    p.start()
+    assert ready.wait(60)
+    with Claim(tmp_path, "two_pin-n20_pre-post") as c:
+        assert not c.held  # the other process has it
+    with Claim(tmp_path, "two_pin-n10_pre-post") as c:
+        assert c.held  # another variant is free
+    with Claim(tmp_path, "two_pin-n20_pre-post", enabled=False) as c:
+        assert c.held  # a report-only run takes no lock
+    release.set()
+    p.join(60)
+    assert p.exitcode == 0
+    with Claim(tmp_path, "two_pin-n20_pre-post") as c:
+        assert c.held  # released with its process

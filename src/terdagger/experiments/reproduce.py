@@ -134,6 +134,48 @@ class Ledger:
         return {k: v["seconds"] for k, v in self.data.items()}
 
 
+class Claim:
+    """A stage chain that one process works on: an exclusive, non-blocking ``flock`` on ``<dir>/<name>.lock``.
+
+    Two ``--part ablations`` processes thus split the Table 5 / 6 residuals between them: each skips a variant
+    the other holds. The kernel drops the lock when its process dies, so a killed run leaves nothing stale.
+    ``held`` is False when another process holds it. ``enabled=False`` takes no lock and counts as held (a
+    report-only run, which only reads the ledger).
+    """
+
+    def __init__(self, directory: Path, name: str, enabled: bool = True) -> None:
+        self.path = directory / f"{name.replace('/', '_')}.lock"
+        self.enabled = enabled
+        self.held = False
+        self._file = None
+
+    def __enter__(self) -> "Claim":
+        import fcntl
+
+        if not self.enabled:
+            self.held = True
+            return self
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "a+")
+        try:
+            fcntl.flock(self._file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._file.close()
+            self._file = None
+            return self
+        self.held = True
+        self._file.truncate(0)
+        self._file.write(f"{os.getpid()}\n")
+        self._file.flush()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._file is not None:
+            self._file.close()  # closing the descriptor releases the lock
+            self._file = None
+        self.held = False
+
+
 def _subset_tag(regions) -> str:
     return "-".join(r for r in regions)
 
@@ -167,9 +209,9 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
     ep = cfg.epochs
     ov = cfg.overrides
 
-    def stage(name, fn):
+    def stage(name, fn, elsewhere=False):
         mine = {"all": True, "main": not _is_ablation_stage(name), "ablations": _is_ablation_stage(name)}[cfg.part]
-        if cfg.report_only or not mine:  # another process's stage: what the ledger on disk says (None if not done)
+        if cfg.report_only or not mine or elsewhere:  # another process's stage: what the ledger on disk says (None if not done)
             ledger.data = ledger._read()
             return ledger.data.get(name, {}).get("output")
         console.log(f"stage {name}")
@@ -247,7 +289,14 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
             variants = [(s, 20) for s in region_subsets() if s != ("pre",) and len(s) < 4]
             variants += [(FULL, n) for n in cfg.n_points if n != 20]
             for regions, n in variants:
-                evaluated(f"TER[{_subset_tag(regions)},N={n}]", ckpt["base"], residual(regions, n))
+                method = f"TER[{_subset_tag(regions)},N={n}]"
+                with Claim(work / "claims", f"{task}-{residual_tag(regions, n)}",
+                           enabled=not cfg.report_only) as claim:
+                    if claim.held:
+                        evaluated(method, ckpt["base"], residual(regions, n))
+                    else:  # a second ablations process works on this one: take what it has finished
+                        console.log(f"{method}: another process is on it, skipping")
+                        evals[method] = stage(f"{task}/eval/{method}", None, elsewhere=True)
 
         def rate(m):
             return None if evals.get(m) is None else evals[m]["rate"]
