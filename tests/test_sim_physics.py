@@ -125,6 +125,18 @@ def test_capture_range_inside_succeeds_and_beyond_jams(usb_env):
         assert abs(out["final_wrench"][2]) > 3 * max(aligned_fz, 3.0)
 
 
+@pytest.mark.parametrize("task", ["usb", "two_pin"])
+def test_a_plug_lowered_beside_the_socket_block_is_not_a_success(task):
+    # the socket block stands socket_height_m above the table: beside it, the plug tip gets below its top face
+    env = InsertionEnv(task, cameras=(), realism=CLEAN)
+    spec = env.task
+    out = run_scripted_episode(env, seed=2, approach_offset_m=(0.0, spec.socket_half_extent_m[1] + 0.015))
+    assert out["insertion_depth_m"] >= spec.success_depth_m  # as deep as an insertion...
+    assert out["lateral_error_m"] > 0.01  # ... but beside the block
+    assert not out["success"] and out["termination"] in ("timeout", "jam")
+    env.close()
+
+
 def test_same_seed_same_episode():
     runs = []
     for _ in range(2):

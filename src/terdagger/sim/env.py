@@ -5,7 +5,8 @@ controller for 20 physics steps of 1 ms. Observation (a dict): ``front``, ``wris
 ``ee_pose`` (7), ``ee_wrench`` (6, the estimate ``pinv(J^T) tau_ext``), ``joint_pos``, ``joint_vel``,
 ``joint_torque`` (7). Privileged state for experts and evaluation only is in ``info``.
 
-Termination (``info["termination"]``): ``"success"`` (plug tip deeper than the task's success depth),
+Termination (``info["termination"]``): ``"success"`` (plug tip deeper than the task's success depth, within
+``success_lateral_m`` of the socket axis: the plug is in the holes, not down beside the socket block),
 ``"jam"`` (the estimated force above ``jam_force_n`` for ``jam_hold_steps`` steps), ``"fault"`` (the controller
 stopped on a fault) — all ``terminated``; ``"timeout"`` after ``max_steps`` — ``truncated``.
 """
@@ -181,7 +182,7 @@ class InsertionEnv(gym.Env):
         termination = None
         if self.robot.fault is not None:
             termination = "fault"
-        elif depth >= self.task.success_depth_m:
+        elif depth >= self.task.success_depth_m and lateral <= self.task.success_lateral_m:
             termination = "success"
         elif self._jam_count >= self.task.jam_hold_steps:
             termination = "jam"

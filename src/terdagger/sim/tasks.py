@@ -84,6 +84,9 @@ class TaskSpec:
     hole_depth_m: float  # depth of every hole below the top face
     plug_length_m: float  # length of the plug features (shell / pins) below the plug carrier
     success_depth_m: float  # insertion depth of the plug tip below the top face that counts as success
+    # ... with the tip this close to the socket axis: a plug at that depth further out went down beside the
+    # block (its top is socket_height_m above the table), not into the holes, whose clearance is 0.1 mm
+    success_lateral_m: float = 1.0e-3
     clearance_m: float = 1.0e-4  # plug feature is this much smaller than the hole (total, not per side)
     chamfer_m: float = 1.0e-3  # 45-degree lead-in width around every hole opening
     socket_half_extent_m: tuple[float, float] = (0.02, 0.015)  # half size of the socket block in x, y
@@ -104,6 +107,8 @@ class TaskSpec:
             raise ValueError(f"task {self.name!r} has no holes")
         if self.chamfer_m < 0 or self.clearance_m <= 0:
             raise ValueError(f"task {self.name!r}: chamfer must be >= 0 and clearance > 0")
+        if not 0.0 < self.success_lateral_m < min(self.socket_half_extent_m):
+            raise ValueError(f"task {self.name!r}: success_lateral_m must be in (0, the socket's half extent)")
         if self.success_depth_m >= min(self.hole_depth_m, self.plug_length_m):
             raise ValueError(f"task {self.name!r}: success depth must be less than hole depth and plug length")
 
