@@ -130,6 +130,15 @@ def test_dagger_round_killed_mid_way_resumes(tmp_path):
     assert len(corr) == 3
     seeds = [corr.episode_meta(i)["seed"] for i in range(3)]
     assert len(set(seeds)) == 3  # nothing collected twice
+    from terdagger.experiments.dagger import rollout_stats
+
+    assert rollout_stats(tmp_path / "round" / "corrections.zarr")["threshold"] == -1.0  # recorded with the rollouts
+    # more corrections under another threshold would mix two detectors in one store: refused, store untouched
+    other = [a if a != "-1" else "-2" for a in args]
+    other[other.index("--corrections") + 1] = "4"
+    res = subprocess.run([*CLI, *other], capture_output=True, text=True, timeout=900)
+    assert res.returncode != 0 and "collected with force threshold [-1.0], not -2.0" in res.stderr + res.stdout
+    assert len(EpisodeStore.open(tmp_path / "round" / "corrections.zarr")) == 3
 
 
 @pytest.mark.slow  # the nine tiny ablation residuals take a few minutes

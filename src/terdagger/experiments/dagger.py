@@ -138,8 +138,13 @@ def collect_corrections(cfg: CollectConfig, progress=None, runner=None, env=None
     stored_seeds = {store.episode_meta(i)["seed"] for i in range(len(store))}
     done_seeds = {r["seed"] for r in log} | stored_seeds
     seed = max(done_seeds, default=cfg.seed0 - 1) + 1
+    c = None
     if cfg.trigger == "force":
-        c = cfg.threshold if cfg.threshold is not None else load_threshold(cfg.policy, cfg.task, "force")
+        c = float(cfg.threshold if cfg.threshold is not None else load_threshold(cfg.policy, cfg.task, "force"))
+        used = {r["threshold"] for r in log if r.get("threshold") is not None}
+        if used and used != {c}:
+            raise ValueError(f"{cfg.out}: its rollouts were collected with force threshold {sorted(used)}, not {c}: "
+                             "resume with the same threshold (--threshold) or collect into a new store")
         detector = make_detector("force", c)
     else:
         detector = OracleTrigger(env)
@@ -159,6 +164,8 @@ def collect_corrections(cfg: CollectConfig, progress=None, runner=None, env=None
 
         r = run_policy(env, runner, seed, detector=detector, on_alarm=on_alarm, record_images=True)
         rec = {"seed": seed, "termination": r.termination, "alarm_step": r.alarm_step, "steps": r.steps}
+        if c is not None:
+            rec["threshold"] = c
         corr = holder.get("correction")
         if corr is not None:
             rec.update(correction_success=corr.success, oracle_false_alarm=holder["oracle_false_alarm"])
@@ -199,6 +206,8 @@ def rollout_stats(corrections_path: str | Path) -> dict:
         "oracle_false_alarms": sum(bool(r.get("oracle_false_alarm")) for r in alarms),
         "no_alarm_success": sum(r["termination"] == "success" for r in log if r.get("alarm_step") is None),
         "no_alarm_failure": sum(r["termination"] != "success" for r in log if r.get("alarm_step") is None),
+        # the force detector's threshold the rollouts ran with (None: the oracle, or a log from before it was kept)
+        "threshold": next((r["threshold"] for r in log if r.get("threshold") is not None), None),
     }
 
 
