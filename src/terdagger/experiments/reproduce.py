@@ -457,16 +457,20 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
     L += ["", "## Detection (precision / recall at 100 % recall threshold)", ""]
     for t, d in summary["detection"].items():
         L.append(f"- {t}: " + ", ".join(f"{k} {100 * v['precision']:.0f}/{100 * v['recall']:.0f}"
-                                       for k, v in d.items() if isinstance(v, dict)) + (f" ({d['note']})" if "note" in d else ""))
+                                       for k, v in d.items() if isinstance(v, dict)) + (f" ({d['note']})" if "note" in d else "")
+                 + (f"; force threshold {d['force']['threshold']:.4g}" if isinstance(d.get("force"), dict) else ""))
     L += ["", "## Interventions (collection of the 50 corrections)", "",
           "False alarms are judged from the privileged state at the alarm (plug still laterally inside the capture "
-          "range and not inserted): a proxy, not a counterfactual replay.", "",
+          "range and not inserted): a proxy, not a counterfactual replay. The threshold is the force detector's "
+          "the rollouts ran with (HG-DAgger's oracle has none); a detection section that was re-evaluated after "
+          "the corrections were collected may show another.", "",
           "| task | method | rollouts | interventions | successful corrections | false alarms | "
-          "no-alarm successes | no-alarm failures |", "|---|---|---|---|---|---|---|---|"]
+          "no-alarm successes | no-alarm failures | threshold |", "|---|---|---|---|---|---|---|---|---|"]
     for t, d in summary["interventions"].items():
         for m, st in d.items():
+            thr = "" if st.get("threshold") is None else f"{st['threshold']:.4g}"
             L.append(f"| {t} | {m} | {st['rollouts']} | {st['interventions']} | {st['successful_corrections']} | "
-                     f"{st['oracle_false_alarms']} | {st['no_alarm_success']} | {st['no_alarm_failure']} |")
+                     f"{st['oracle_false_alarms']} | {st['no_alarm_success']} | {st['no_alarm_failure']} | {thr} |")
     L += ["", "## How the evaluation rollouts ended", "",
           "A jam is the estimated force above the task's jam limit for 0.1 s; a timeout is no insertion within the "
           "task's step budget; clips count residual outputs cut to their bound.", "",
