@@ -214,7 +214,7 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
         if cfg.report_only or not mine or elsewhere:  # another process's stage: what the ledger on disk says (None if not done)
             ledger.data = ledger._read()
             return ledger.data.get(name, {}).get("output")
-        console.log(f"stage {name}")
+        console.log(f"stage {name}", markup=False)  # names hold [...]: no rich markup
         return ledger.run(name, fn)
 
     def train(kind, data, out, init=None, finetune=False):
@@ -295,7 +295,7 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
                     if claim.held:
                         evaluated(method, ckpt["base"], residual(regions, n))
                     else:  # a second ablations process works on this one: take what it has finished
-                        console.log(f"{method}: another process is on it, skipping")
+                        console.log(f"{method}: another process is on it, skipping", markup=False)
                         evals[method] = stage(f"{task}/eval/{method}", None, elsewhere=True)
 
         def rate(m):
