@@ -84,6 +84,7 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     assert outcomes["success"] == round(summary["table1"]["usb"]["TER-DAgger"]) and "residual_clips" in outcomes
     assert "residual_clips" not in summary["outcomes"]["usb"]["ACT"]
     assert ("failure_lateral_mm_median" in outcomes) == (outcomes["success"] == 0)
+    assert ("failure_abs_offset_mm_median" in outcomes) == (outcomes["success"] == 0)
     report = (tmp_path / "res" / "cpu" / "report.md").read_text()
     assert "Table 1" in report and "How the evaluation rollouts ended" in report and (tmp_path / "res" / "cpu" / "table1.png").exists()
     videos = list((tmp_path / "res" / "cpu" / "videos").glob("usb_TER-DAgger_*.mp4"))

@@ -30,6 +30,7 @@ class EvalResult:
     # where the plug tip ended, from the simulator's privileged state (NaN where the robot gives none)
     final_depth_mm: list[float] = field(default_factory=list)
     final_lateral_mm: list[float] = field(default_factory=list)
+    final_offset_mm: list[list[float]] = field(default_factory=list)  # the tip's [x, y] in the socket frame
     extra: dict = field(default_factory=dict)
 
     @property
@@ -44,7 +45,8 @@ class EvalResult:
         return {"task": self.task, "policy": self.policy, "residual": self.residual, "seeds": self.seeds,
                 "success": self.success, "terminations": self.terminations, "steps": self.steps,
                 "rate": self.rate, "ci95": list(self.ci95), "residual_clips": self.residual_clips,
-                "final_depth_mm": self.final_depth_mm, "final_lateral_mm": self.final_lateral_mm, **self.extra}
+                "final_depth_mm": self.final_depth_mm, "final_lateral_mm": self.final_lateral_mm, "final_offset_mm": self.final_offset_mm,
+                **self.extra}
 
 
 _CACHE: dict = {}
@@ -73,7 +75,18 @@ def make_env_for(task: str, runner):
     return _CACHE[key]
 
 
-def _trial(args) -> tuple[int, bool, str, int, int, float, float]:
+def _tip_offset_socket_mm(info: dict) -> list[float]:
+    """[x, y] of the plug tip in the socket frame [mm]: p_socket_tip = q_world_socket^-1 (p_world_tip - p_world_socket)."""
+    from terdagger.geometry import quat_conj, quat_rotate
+
+    if "socket_pose" not in info or "plug_tip_pose" not in info:
+        return [float("nan"), float("nan")]
+    sock, tip = np.asarray(info["socket_pose"]), np.asarray(info["plug_tip_pose"])
+    rel = quat_rotate(quat_conj(sock[3:]), tip[:3] - sock[:3])
+    return [1e3 * float(rel[0]), 1e3 * float(rel[1])]
+
+
+def _trial(args) -> tuple[int, bool, str, int, int, float, float, list[float]]:
     task, policy_path, residual_path, seed, threads, max_steps = args
     import torch
 
@@ -84,7 +97,8 @@ def _trial(args) -> tuple[int, bool, str, int, int, float, float]:
     env = make_env_for(task, runner)
     r = run_policy(env, runner, seed, max_steps=max_steps)
     depth_mm, lateral_mm = (1e3 * float(r.info.get(k, np.nan)) for k in ("insertion_depth_m", "lateral_error_m"))
-    return seed, bool(r.success), str(r.termination), int(r.steps), int(r.residual_clips), depth_mm, lateral_mm
+    return (seed, bool(r.success), str(r.termination), int(r.steps), int(r.residual_clips), depth_mm, lateral_mm,
+            _tip_offset_socket_mm(r.info))
 
 
 def evaluate_policy(task: str, policy: str | Path, residual: str | Path | None = None, episodes: int = 50,
@@ -94,7 +108,7 @@ def evaluate_policy(task: str, policy: str | Path, residual: str | Path | None =
     jobs = [(task, str(policy), str(residual) if residual else None, seed0 + i, threads, max_steps)
             for i in range(episodes)]
     res = EvalResult(task, str(policy), str(residual) if residual else None, [], [], [], [])
-    for seed, ok, term, steps, clips, depth_mm, lateral_mm in parallel_map(_trial, jobs, workers, backend):
+    for seed, ok, term, steps, clips, depth_mm, lateral_mm, offset_mm in parallel_map(_trial, jobs, workers, backend):
         res.seeds.append(seed)
         res.success.append(ok)
         res.terminations.append(term)
@@ -102,6 +116,7 @@ def evaluate_policy(task: str, policy: str | Path, residual: str | Path | None =
         res.residual_clips += clips
         res.final_depth_mm.append(depth_mm)
         res.final_lateral_mm.append(lateral_mm)
+        res.final_offset_mm.append(offset_mm)
         if progress is not None:
             progress()
     return res

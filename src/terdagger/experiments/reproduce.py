@@ -338,6 +338,9 @@ def _outcomes(e: dict) -> dict:
     lateral = [x for x, ok in zip(e.get("final_lateral_mm", []), e["success"]) if not ok and np.isfinite(x)]
     if lateral:  # evaluations recorded before the final plug state was kept have none
         out["failure_lateral_mm_median"] = float(np.median(lateral))
+    offsets = [x for x, ok in zip(e.get("final_offset_mm", []), e["success"]) if not ok and np.all(np.isfinite(x))]
+    if offsets:  # which way the failures missed: |x| and |y| in the socket frame (the socket varies along y)
+        out["failure_abs_offset_mm_median"] = [float(v) for v in np.median(np.abs(offsets), axis=0)]
     return out
 
 
@@ -475,12 +478,15 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
           "A jam is the estimated force above the task's jam limit for 0.1 s; a timeout is no insertion within the "
           "task's step budget; clips count residual outputs cut to their bound.", "",
           "| task | method | " + " | ".join(TERMINATIONS) + " | mean steps | residual clips | "
-          "failures' median lateral error at the end [mm] |", "|---|---|" + "---|" * (len(TERMINATIONS) + 3)]
+          "failures' median lateral error at the end [mm] | ... median abs x / y in the socket frame [mm] |",
+          "|---|---|" + "---|" * (len(TERMINATIONS) + 4)]
     for t, d in summary.get("outcomes", {}).items():
         for m, o in d.items():
             L.append(f"| {t} | {m} | " + " | ".join(str(o[k]) for k in TERMINATIONS)
                      + f" | {o['mean_steps']:.0f} | {o.get('residual_clips', '')} | "
-                     + (f"{o['failure_lateral_mm_median']:.1f} |" if "failure_lateral_mm_median" in o else " |"))
+                     + (f"{o['failure_lateral_mm_median']:.1f} |" if "failure_lateral_mm_median" in o else " |")
+                     + (" {:.1f} / {:.1f} |".format(*o["failure_abs_offset_mm_median"])
+                        if "failure_abs_offset_mm_median" in o else " |"))
     videos = sorted((res_dir / "videos").glob("*.mp4")) if (res_dir / "videos").is_dir() else []
     if videos:
         L += ["", "## Videos (front | wrist camera; one success and one failure per method)", ""]
