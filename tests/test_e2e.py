@@ -79,6 +79,7 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     assert 0.0 <= summary["supplementary"]["usb"]["HG-DAgger (aggregated)"] <= 1.0
     assert summary["interventions"]["usb"]["TER-DAgger"]["interventions"] >= 1
     assert "usb/eval/TER-DAgger" in summary["stage_seconds"]
+    assert summary["training_seconds"]["usb/train/base"] > 0  # one epoch, summed from its metrics.csv
     outcomes = summary["outcomes"]["usb"]["TER-DAgger"]  # every trial ended one way, the residual's clips counted
     assert sum(outcomes[k] for k in ("success", "jam", "timeout", "fault", "policy_fault")) == 1
     assert outcomes["success"] == round(summary["table1"]["usb"]["TER-DAgger"]) and "residual_clips" in outcomes

@@ -320,6 +320,7 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
         if cfg.videos and all(evals.get(m) is not None for m in METHODS):
             stage(f"{task}/videos", lambda: _videos(task, runs, evals, res_dir / "videos", cfg.max_steps))
     summary["stage_seconds"] = ledger.seconds()
+    summary["training_seconds"] = _training_seconds(ledger.data)
     summary["complete"] = all(v is not None for t in ("table1", "table4", "table5", "table6", "supplementary")
                               for rows in summary[t].values() for v in rows.values())
     (res_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
@@ -327,6 +328,23 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
     (res_dir / "report.md").write_text(report_markdown(summary, res_dir))
     console.print(f"report: {res_dir / 'report.md'}" + ("" if summary["complete"] else " (partial: rerun to continue)"))
     return summary
+
+
+def _training_seconds(stages: dict) -> dict[str, float]:
+    """Per training stage, its epochs' summed time from ``metrics.csv`` beside the checkpoint: unlike the ledger's
+    wall time (the run that finished the stage), it includes the epochs of earlier, resumed runs."""
+    import csv
+
+    out = {}
+    for name, rec in stages.items():
+        ckpt = rec.get("output")
+        if not isinstance(ckpt, str) or not ckpt.endswith(".pt"):
+            continue
+        metrics = Path(ckpt).parent / "metrics.csv"
+        if metrics.exists():
+            with open(metrics, newline="") as f:
+                out[name] = float(sum(float(r["epoch_s"]) for r in csv.DictReader(f) if r.get("epoch_s")))
+    return out
 
 
 def _outcomes(e: dict) -> dict:
@@ -491,6 +509,11 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
     if videos:
         L += ["", "## Videos (front | wrist camera; one success and one failure per method)", ""]
         L += [f"- [{v.stem}](videos/{v.name})" for v in videos]
-    L += ["", "## Stage wall times [s]", "", "| stage | seconds |", "|---|---|"]
-    L += [f"| {k} | {v:.0f} |" for k, v in summary["stage_seconds"].items()]
+    L += ["", "## Stage wall times [s]", "",
+          "The wall time of the run that finished each stage; a training stage resumed across sessions also gives "
+          "its epochs' summed time over every run (validation and checkpoints excluded).", "",
+          "| stage | seconds | training epochs [s] |", "|---|---|---|"]
+    train_s = summary.get("training_seconds", {})
+    L += [f"| {k} | {v:.0f} | " + (f"{train_s[k]:.0f}" if k in train_s else "") + " |"
+          for k, v in summary["stage_seconds"].items()]
     return "\n".join(L) + "\n"
