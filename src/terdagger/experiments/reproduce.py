@@ -291,7 +291,7 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
             for regions, n in variants:
                 method = f"TER[{_subset_tag(regions)},N={n}]"
                 with Claim(work / "claims", f"{task}-{residual_tag(regions, n)}",
-                           enabled=not cfg.report_only) as claim:
+                           enabled=not cfg.report_only and cfg.part != "main") as claim:  # main only reads
                     if claim.held:
                         evaluated(method, ckpt["base"], residual(regions, n))
                     else:  # a second ablations process works on this one: take what it has finished
