@@ -114,7 +114,7 @@ def test_evaluate_policy_counts_and_interval(tmp_path):
     rel = quat_rotate(quat_conj(r.info["socket_pose"][3:]), r.info["plug_tip_pose"][:3] - r.info["socket_pose"][:3])
     np.testing.assert_allclose(res.final_depth_mm[1], -1e3 * rel[2], atol=1e-6)
     np.testing.assert_allclose(res.final_lateral_mm[1], 1e3 * np.hypot(rel[0], rel[1]), atol=1e-6)
-    np.testing.assert_allclose(np.hypot(*res.final_offset_mm[1]), res.final_lateral_mm[1], atol=1e-6)  # env's xmat path
+    np.testing.assert_allclose(res.final_offset_mm[1], 1e3 * rel[:2], atol=1e-6)
     assert res.final_depth_mm[1] < 0  # 0.1 s after the start the plug is still above the socket
 
 

@@ -45,8 +45,8 @@ class EvalResult:
         return {"task": self.task, "policy": self.policy, "residual": self.residual, "seeds": self.seeds,
                 "success": self.success, "terminations": self.terminations, "steps": self.steps,
                 "rate": self.rate, "ci95": list(self.ci95), "residual_clips": self.residual_clips,
-                "final_depth_mm": self.final_depth_mm, "final_lateral_mm": self.final_lateral_mm, "final_offset_mm": self.final_offset_mm,
-                **self.extra}
+                "final_depth_mm": self.final_depth_mm, "final_lateral_mm": self.final_lateral_mm,
+                "final_offset_mm": self.final_offset_mm, **self.extra}
 
 
 _CACHE: dict = {}
@@ -75,17 +75,6 @@ def make_env_for(task: str, runner):
     return _CACHE[key]
 
 
-def _tip_offset_socket_mm(info: dict) -> list[float]:
-    """[x, y] of the plug tip in the socket frame [mm]: p_socket_tip = q_world_socket^-1 (p_world_tip - p_world_socket)."""
-    from terdagger.geometry import quat_conj, quat_rotate
-
-    if "socket_pose" not in info or "plug_tip_pose" not in info:
-        return [float("nan"), float("nan")]
-    sock, tip = np.asarray(info["socket_pose"]), np.asarray(info["plug_tip_pose"])
-    rel = quat_rotate(quat_conj(sock[3:]), tip[:3] - sock[:3])
-    return [1e3 * float(rel[0]), 1e3 * float(rel[1])]
-
-
 def _trial(args) -> tuple[int, bool, str, int, int, float, float, list[float]]:
     task, policy_path, residual_path, seed, threads, max_steps = args
     import torch
@@ -97,8 +86,8 @@ def _trial(args) -> tuple[int, bool, str, int, int, float, float, list[float]]:
     env = make_env_for(task, runner)
     r = run_policy(env, runner, seed, max_steps=max_steps)
     depth_mm, lateral_mm = (1e3 * float(r.info.get(k, np.nan)) for k in ("insertion_depth_m", "lateral_error_m"))
-    return (seed, bool(r.success), str(r.termination), int(r.steps), int(r.residual_clips), depth_mm, lateral_mm,
-            _tip_offset_socket_mm(r.info))
+    offset_mm = [1e3 * float(v) for v in r.info.get("tip_in_socket_m", (np.nan, np.nan))[:2]]
+    return seed, bool(r.success), str(r.termination), int(r.steps), int(r.residual_clips), depth_mm, lateral_mm, offset_mm
 
 
 def evaluate_policy(task: str, policy: str | Path, residual: str | Path | None = None, episodes: int = 50,

@@ -176,7 +176,8 @@ class InsertionEnv(gym.Env):
                 self._max_pen = max(self._max_pen, self._penetration())
         self._steps += 1
         obs = self._observation()
-        depth, lateral = self._insertion()
+        p_socket_tip = self._tip_in_socket()
+        depth, lateral = self._depth_lateral(p_socket_tip)
         force = float(np.linalg.norm(obs["ee_wrench"][:3]))
         self._jam_count = self._jam_count + 1 if force > self.task.jam_force_n else 0
         termination = None
@@ -188,7 +189,7 @@ class InsertionEnv(gym.Env):
             termination = "jam"
         elif self._steps >= self.max_steps:
             termination = "timeout"
-        info = self._info(termination, report.clipped, (depth, lateral))
+        info = self._info(termination, report.clipped, p_socket_tip)
         reward = 1.0 if termination == "success" else 0.0
         terminated = termination in ("success", "jam", "fault")
         truncated = termination == "timeout"
@@ -216,14 +217,21 @@ class InsertionEnv(gym.Env):
         mujoco.mju_mat2Quat(q, d.site_xmat[self._tip_site])
         return np.concatenate([d.site_xpos[self._tip_site], q])
 
-    def _insertion(self) -> tuple[float, float]:
-        """(depth of the plug tip below the socket top [m], lateral error in the socket plane [m])."""
+    def _tip_in_socket(self) -> np.ndarray:
+        """p_socket_tip [m]: the plug tip in the socket frame (z up from the top face)."""
         # p_socket_tip = R_world_socket^T (p_world_tip - p_world_socket); the socket is a mocap body, so its
         # rotation matrix is MuJoCo's (mj_forward at reset), no quaternion maths per step
         d = self.robot.data
         R_world_socket = d.xmat[self._socket_body].reshape(3, 3)
-        rel = R_world_socket.T @ (d.site_xpos[self._tip_site] - self.socket_pose[:3])
-        return float(-rel[2]), float(np.hypot(rel[0], rel[1]))
+        return R_world_socket.T @ (d.site_xpos[self._tip_site] - self.socket_pose[:3])
+
+    @staticmethod
+    def _depth_lateral(p_socket_tip: np.ndarray) -> tuple[float, float]:
+        return float(-p_socket_tip[2]), float(np.hypot(p_socket_tip[0], p_socket_tip[1]))
+
+    def _insertion(self) -> tuple[float, float]:
+        """(depth of the plug tip below the socket top [m], lateral error in the socket plane [m])."""
+        return self._depth_lateral(self._tip_in_socket())
 
     def target_tcp_pose(self, depth_m: float = 0.0) -> np.ndarray:
         """Privileged: the TCP pose that puts the real plug tip ``depth_m`` below the socket top, aligned."""
@@ -266,13 +274,15 @@ class InsertionEnv(gym.Env):
         d = self.robot.data
         return max(0.0, -float(d.contact.dist.min())) if d.ncon else 0.0
 
-    def _info(self, termination: str | None, clipped: bool, insertion: tuple[float, float] | None = None) -> dict:
-        depth, lateral = self._insertion() if insertion is None else insertion
+    def _info(self, termination: str | None, clipped: bool, p_socket_tip: np.ndarray | None = None) -> dict:
+        p_socket_tip = self._tip_in_socket() if p_socket_tip is None else p_socket_tip
+        depth, lateral = self._depth_lateral(p_socket_tip)
         return {
             "success": termination == "success",
             "termination": termination,
             "insertion_depth_m": depth,
             "lateral_error_m": lateral,
+            "tip_in_socket_m": p_socket_tip,
             "contact_wrench": self.contact_wrench(),
             "socket_pose": self.socket_pose.copy(),
             "target_pose": self._target_pose.copy(),
