@@ -1,9 +1,8 @@
 import os
+import signal
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
-
-import signal
 
 # A runner that starts the suite in the background (`cmd &` in a script, nohup) hands it SIGINT ignored, and
 # subprocesses inherit that: the Ctrl-C tests' children would then never see their SIGINT. Take the default
