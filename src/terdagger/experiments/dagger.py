@@ -211,17 +211,33 @@ def rollout_stats(corrections_path: str | Path) -> dict:
     }
 
 
-def _split(ep: dict, meta: dict) -> tuple[dict, dict]:
+HUMAN_FROM = ("approach", "insert")
+
+
+def _split(ep: dict, meta: dict, human_from: str = "approach") -> tuple[dict, dict]:
+    """The base rollout and the human demonstration of one correction. ``human_from="approach"`` (the default):
+    the demonstration from the approach pose on, its settle hold included; ``"insert"``: from the first
+    insertion step on (the settle hold at the approach pose dropped)."""
+    if human_from not in HUMAN_FROM:
+        raise ValueError(f"human_from must be one of {HUMAN_FROM}, got {human_from!r}")
     n_b = meta["n_rollout"]
     s = n_b + meta["demo_start"]
+    if human_from == "insert":
+        later = np.flatnonzero(ep["phase"][s:] == PHASE_INSERT)
+        if later.size == 0:
+            raise ValueError("a correction without insertion steps: it cannot start the demonstration at 'insert'")
+        s += int(later[0])
     base = {k: v[:n_b] for k, v in ep.items()}
     human = {k: v[s:] for k, v in ep.items()}
     return base, human
 
 
 def build_residual_store(corrections: str | Path, out: str | Path, n_points: int = 20,
-                         regions=("pre", "transition", "human", "post")) -> EpisodeStore:
+                         regions=("pre", "transition", "human", "post"), human_from: str = "approach") -> EpisodeStore:
     """Residual training samples (the paper's four regions, or a subset) from a corrections store.
+
+    ``human_from``: where the human demonstration X_h starts (``_split``): at the approach pose (the paper's
+    corrective demonstration, with the simulated human's 0.3 s settle hold), or at the first insertion step.
 
     In a later round the rollout ran base + the previous residual; its pre-deviation steps were right as
     executed, so their label is the executed residual ``A_exec ⊖ Â`` (in round 1 that is the paper's 0).
@@ -231,11 +247,13 @@ def build_residual_store(corrections: str | Path, out: str | Path, n_points: int
     executed_residual = bool(src.meta.get("residual"))
     meta = {"task": src.meta["task"], "fps": 50, "kind": "residual", "n_points": int(n_points),
             "regions": list(regions), "corrections": str(corrections)}
+    if human_from != "approach":  # recorded when not the default (stores built before the option stay compatible)
+        meta["human_from"] = human_from
     extra = {"base_action": pose_key("base action A_hat_{t+1}"), "residual": float_key(6, "float64", "dA_{t+1}")}
     out_store = EpisodeStore.create(out, meta=meta, image_hw=src.image_hw, extra_keys=extra, exist_ok=True)
     for i in range(len(out_store), len(src)):
         ep = src.get_episode(i)
-        b, h = _split(ep, src.episode_meta(i))
+        b, h = _split(ep, src.episode_meta(i), human_from)
         smp = residual_samples(b["ee_pose"], b["base_action"], h["ee_pose"], h["base_action"], n_points=n_points,
                                regions=tuple(regions))
         rows = {k: np.empty((len(smp),) + ep[k].shape[1:], ep[k].dtype) for k in OBS_KEYS}

@@ -1,0 +1,34 @@
+"""Where a correction's human demonstration starts (``_split``): the approach pose or the first insertion step."""
+
+import numpy as np
+import pytest
+
+from terdagger.experiments.dagger import _split
+from terdagger.experts.scripted import PHASE_INSERT, PHASE_REPOSITION, PHASE_SETTLE
+
+
+def _episode(n_b=5, n_rep=4, n_settle=3, n_ins=6):
+    phase = np.concatenate([np.full(n_b, -1), np.full(n_rep, PHASE_REPOSITION), np.full(n_settle, PHASE_SETTLE),
+                            np.full(n_ins, PHASE_INSERT)]).astype(np.int8)
+    ep = {"phase": phase, "ee_pose": np.arange(len(phase), dtype=float)[:, None] * np.ones(7)}
+    return ep, {"n_rollout": n_b, "demo_start": n_rep}
+
+
+def test_split_from_approach_keeps_the_settle_hold_and_from_insert_drops_it() -> None:
+    ep, meta = _episode()
+    base, human = _split(ep, meta)
+    np.testing.assert_array_equal(base["ee_pose"][:, 0], np.arange(5))
+    np.testing.assert_array_equal(human["phase"], [PHASE_SETTLE] * 3 + [PHASE_INSERT] * 6)
+    base_i, human_i = _split(ep, meta, "insert")
+    np.testing.assert_array_equal(base_i["ee_pose"], base["ee_pose"])
+    np.testing.assert_array_equal(human_i["phase"], [PHASE_INSERT] * 6)
+    np.testing.assert_array_equal(human_i["ee_pose"][:, 0], np.arange(12, 18))
+
+
+def test_split_bad_start_and_a_correction_without_insertion() -> None:
+    ep, meta = _episode()
+    with pytest.raises(ValueError, match="human_from"):
+        _split(ep, meta, "settle")
+    ep, meta = _episode(n_ins=0)
+    with pytest.raises(ValueError, match="without insertion"):
+        _split(ep, meta, "insert")
