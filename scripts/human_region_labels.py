@@ -1,5 +1,6 @@
-"""The residual labels' z component (and lateral size) per region of the full TER-DAgger samples, with the human region split by
-the simulated human's phase (settle hold at the approach pose / insertion above or below 20 mm).
+"""The residual labels' z component and lateral size, and the measured force at each sample's state, per region
+of the full TER-DAgger samples, with the human region split by the simulated human's phase (the settle hold at
+the approach pose / insertion above or below 20 mm).
 
 Heights are above the demonstration's last pose (the inserted plug); dz > 0 means the label moves the target
 up relative to the base action. Recomputes the samples from the corrections store (no images read).
@@ -20,23 +21,25 @@ task = sys.argv[1]
 corr = EpisodeStore.open(f"runs/cpu/{task}/ter/corrections.zarr")
 groups: dict[str, list] = {}
 for i in range(len(corr)):
-    ep = corr.get_episode(i, keys=["ee_pose", "base_action", "phase"])
+    ep = corr.get_episode(i, keys=["ee_pose", "base_action", "phase", "ee_wrench"])
     b, h = _split(ep, corr.episode_meta(i))
     smp = residual_samples(b["ee_pose"], b["base_action"], h["ee_pose"], h["base_action"], n_points=20)
     z_end = h["ee_pose"][-1, 2]
-    for reg, t, state, res in zip(smp.region, smp.t, smp.state, smp.residual):
+    for reg, src, t, state, res in zip(smp.region, smp.source, smp.t, smp.state, smp.residual):
+        force_n = np.linalg.norm((b if src == 0 else h)["ee_wrench"][t, :3])  # the measured force at that state
         name = REGIONS[reg]
         height = state[2] - z_end
         if name == "human":
             name = ("human/settle" if h["phase"][t] == PHASE_SETTLE else
                     "human/insert above 20 mm" if height > 0.02 else "human/insert below 20 mm")
-        groups.setdefault(name, []).append((height, res[2], np.hypot(res[0], res[1])))
+        groups.setdefault(name, []).append((1e3 * height, 1e3 * res[2], 1e3 * np.hypot(res[0], res[1]), force_n))
 out = {}
 for name, v in sorted(groups.items()):
-    a = 1e3 * np.asarray(v)
+    a = np.asarray(v)  # height [mm], dz [mm], lateral [mm], force [N]
     out[name] = {"samples": len(a), "height_mm_median": round(float(np.median(a[:, 0])), 1),
                  "dz_mm_mean": round(float(a[:, 1].mean()), 2),
                  "dz_mm_percentiles_5_25_50_75_95": [round(float(x), 1) for x in np.percentile(a[:, 1], [5, 25, 50, 75, 95])],
                  "fraction_up": round(float((a[:, 1] > 0).mean()), 2),
-                 "lateral_mm_median": round(float(np.median(a[:, 2])), 2)}
+                 "lateral_mm_median": round(float(np.median(a[:, 2])), 2),
+                 "force_n_median": round(float(np.median(a[:, 3])), 2)}
 print(json.dumps({"task": task, "corrections": len(corr), "regions": out}, indent=1))
