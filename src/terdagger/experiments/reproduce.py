@@ -509,6 +509,9 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
     if videos:
         L += ["", "## Videos (front | wrist camera; one success and one failure per method)", ""]
         L += [f"- [{v.stem}](videos/{v.name})" for v in videos]
+    if (res_dir / "diagnostics" / "README.md").is_file():  # experiments beside the reproduction, by scripts/
+        L += ["", "## Diagnostics", "", "Experiments and measurements beside the reproduction, each with the script that "
+              "produced it: [diagnostics/README.md](diagnostics/README.md)."]
     L += ["", "## Stage wall times [s]", "",
           "The wall time of the run that finished each stage; a training stage resumed across sessions also gives "
           "its epochs' summed time over every run (validation and checkpoints excluded).", "",
