@@ -3,7 +3,8 @@ of the full TER-DAgger samples, with the human region split by the simulated hum
 the approach pose / insertion above or below 20 mm).
 
 Heights are above the demonstration's last pose (the inserted plug); dz > 0 means the label moves the target
-up relative to the base action. Recomputes the samples from the corrections store (no images read).
+up relative to the base action. Recomputes the samples from the corrections store (no images read); `demo_settle`
+is the measured force over the settle hold of the 100 scripted demonstrations the base was trained on.
 
     python scripts/human_region_labels.py two_pin > results/cpu/diagnostics/two_pin_human_region_labels.json
 """
@@ -42,4 +43,10 @@ for name, v in sorted(groups.items()):
                  "fraction_up": round(float((a[:, 1] > 0).mean()), 2),
                  "lateral_mm_median": round(float(np.median(a[:, 2])), 2),
                  "force_n_median": round(float(np.median(a[:, 3])), 2)}
-print(json.dumps({"task": task, "corrections": len(corr), "regions": out}, indent=1))
+# the same settle hold in the 100 scripted demonstrations the base policy was trained on
+demos = EpisodeStore.open(f"runs/cpu/{task}/demos.zarr")
+f_demo = [np.linalg.norm(ep["ee_wrench"][ep["phase"] == PHASE_SETTLE, :3], axis=1)
+          for ep in (demos.get_episode(i, keys=["ee_wrench", "phase"]) for i in range(len(demos)))]
+demo_settle = {"demos": len(demos), "steps": int(sum(map(len, f_demo))),
+               "force_n_median": round(float(np.median(np.concatenate(f_demo))), 2)}
+print(json.dumps({"task": task, "corrections": len(corr), "regions": out, "demo_settle": demo_settle}, indent=1))
