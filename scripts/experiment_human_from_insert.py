@@ -12,13 +12,13 @@ import json
 import sys
 from pathlib import Path
 
-from terdagger.experiments.dagger import build_residual_store, train_or_resume
+from terdagger.experiments.dagger import build_residual_store, residual_tag, train_or_resume
 from terdagger.experiments.evaluate import evaluate_policy
 from terdagger.experiments.reproduce import FULL, _outcomes
 
 task = sys.argv[1]
 T = Path("runs/cpu") / task
-tag = "n20_pre-transition-human-post_from-insert"
+tag = residual_tag(FULL, 20, "insert")  # n20_pre-transition-human-post_from-insert
 store = build_residual_store(T / "ter" / "corrections.zarr", T / "ter" / f"residual_{tag}.zarr", 20, FULL,
                              human_from="insert")
 print(f"{len(store)} episodes, {store.num_steps} samples", file=sys.stderr, flush=True)

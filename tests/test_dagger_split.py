@@ -1,9 +1,10 @@
-"""Where a correction's human demonstration starts (``_split``): the approach pose or the first insertion step."""
+"""Where a correction's human demonstration starts (``_split``, ``--human-from``): the approach pose or the first
+insertion step."""
 
 import numpy as np
 import pytest
 
-from terdagger.experiments.dagger import _split
+from terdagger.experiments.dagger import RoundConfig, _split, residual_tag
 from terdagger.experts.scripted import PHASE_INSERT, PHASE_REPOSITION, PHASE_SETTLE
 
 
@@ -32,3 +33,12 @@ def test_split_bad_start_and_a_correction_without_insertion() -> None:
     ep, meta = _episode(n_ins=0)
     with pytest.raises(ValueError, match="without insertion"):
         _split(ep, meta, "insert")
+
+
+def test_round_config_and_tag_carry_where_the_demonstration_starts() -> None:
+    regions = ("pre", "transition", "human", "post")
+    assert residual_tag(regions, 20) == "n20_pre-transition-human-post"  # the paper's: existing runs keep their names
+    assert residual_tag(regions, 20, "insert") == "n20_pre-transition-human-post_from-insert"
+    assert RoundConfig("usb", "p.pt", "out", human_from="insert").human_from == "insert"
+    with pytest.raises(ValueError, match="human_from"):
+        RoundConfig("usb", "p.pt", "out", human_from="settle")

@@ -96,7 +96,8 @@ def _cmd_dagger(args) -> int:
     _task_list([args.task])
     run_round(RoundConfig(args.task, str(args.policy), str(args.out), args.corrections, args.profile, args.threshold,
                           args.n_points, tuple(args.regions), args.residual_epochs, dict(args.overrides or []),
-                          args.eval_episodes, args.eval_max_steps, args.workers, rounds=args.rounds))
+                          args.eval_episodes, args.eval_max_steps, args.workers, rounds=args.rounds,
+                          human_from=args.human_from))
     return 0
 
 
@@ -219,6 +220,9 @@ def build_parser(full_train: bool = True) -> argparse.ArgumentParser:
     dg.add_argument("--n-points", type=int, default=20, help="N, the edited segment length")
     dg.add_argument("--regions", nargs="+", default=["pre", "transition", "human", "post"])
     dg.add_argument("--residual-epochs", type=int, default=None)
+    dg.add_argument("--human-from", choices=["approach", "insert"], default="approach",
+                    help="where the human demonstration X_h starts: the approach pose (the paper; the simulated "
+                         "human's settle hold included) or its first insertion step (see docs/dagger.md)")
     dg.add_argument("--set", dest="overrides", action="append", type=_key_value, default=None,
                     metavar="KEY=VALUE", help="override a residual config field")
     dg.add_argument("--eval-episodes", type=int, default=50)

@@ -313,9 +313,10 @@ def build_takeover_store(corrections: str | Path, out: str | Path) -> EpisodeSto
     return out_store
 
 
-def residual_tag(regions, n_points: int) -> str:
-    """Name of a residual variant's store / run: ``n20_pre-transition-human-post``."""
-    return f"n{n_points}_" + "-".join(regions)
+def residual_tag(regions, n_points: int, human_from: str = "approach") -> str:
+    """Name of a residual variant's store / run: ``n20_pre-transition-human-post`` (``..._from-insert`` when the
+    human demonstration starts at its first insertion step)."""
+    return f"n{n_points}_" + "-".join(regions) + ("" if human_from == "approach" else f"_from-{human_from}")
 
 
 def region_subsets() -> list[tuple[str, ...]]:
@@ -379,10 +380,13 @@ class RoundConfig:
     workers: int = 1
     human: HumanModel = field(default_factory=HumanModel)
     rounds: int = 1
+    human_from: str = "approach"  # where X_h starts: the approach pose (the paper) or the first insertion step
 
     def __post_init__(self) -> None:
         if self.rounds < 1:
             raise ValueError(f"rounds must be >= 1, got {self.rounds}")
+        if self.human_from not in HUMAN_FROM:
+            raise ValueError(f"human_from must be one of {HUMAN_FROM}, got {self.human_from!r}")
 
 
 def round_dir(out: str | Path, r: int) -> Path:
@@ -427,10 +431,10 @@ def _one_round(cfg: RoundConfig, r: int, residual: str | None, stores: list[str]
                                           residual=residual), progress=lambda: prog.advance(bar))
     times["corrections_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    tag = residual_tag(cfg.regions, cfg.n_points)
+    tag = residual_tag(cfg.regions, cfg.n_points, cfg.human_from)
     res_store = out / f"residual_{tag}.zarr"
     if not (res_store.exists() and len(EpisodeStore.open(res_store)) == cfg.corrections):
-        build_residual_store(corr_path, res_store, cfg.n_points, cfg.regions)
+        build_residual_store(corr_path, res_store, cfg.n_points, cfg.regions, cfg.human_from)
     times["residual_data_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     data = [*stores, str(res_store)]
