@@ -1,5 +1,6 @@
 """The residual labels' z component and lateral size, and the measured force at each sample's state, per region
-of the full TER-DAgger samples, with the human region split by the simulated human's phase (the settle hold at
+of the full TER-DAgger samples built with X_h from the approach pose (``human_from="approach"``, the default
+until this diagnostic), with the human region split by the simulated human's phase (the settle hold at
 the approach pose / insertion above or below 20 mm).
 
 Heights are above the demonstration's last pose (the inserted plug); dz > 0 means the label moves the target
@@ -23,7 +24,7 @@ corr = EpisodeStore.open(f"runs/cpu/{task}/ter/corrections.zarr")
 groups: dict[str, list] = {}
 for i in range(len(corr)):
     ep = corr.get_episode(i, keys=["ee_pose", "base_action", "phase", "ee_wrench"])
-    b, h = _split(ep, corr.episode_meta(i))
+    b, h = _split(ep, corr.episode_meta(i), "approach")  # keep the settle hold: it is what this measures
     smp = residual_samples(b["ee_pose"], b["base_action"], h["ee_pose"], h["base_action"], n_points=20)
     z_end = h["ee_pose"][-1, 2]
     for reg, src, t, state, res in zip(smp.region, smp.source, smp.t, smp.state, smp.residual):

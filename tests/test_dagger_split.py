@@ -17,13 +17,13 @@ def _episode(n_b=5, n_rep=4, n_settle=3, n_ins=6):
 
 def test_split_from_approach_keeps_the_settle_hold_and_from_insert_drops_it() -> None:
     ep, meta = _episode()
-    base, human = _split(ep, meta)
+    base, human = _split(ep, meta, "approach")
     np.testing.assert_array_equal(base["ee_pose"][:, 0], np.arange(5))
     np.testing.assert_array_equal(human["phase"], [PHASE_SETTLE] * 3 + [PHASE_INSERT] * 6)
-    base_i, human_i = _split(ep, meta, "insert")
-    np.testing.assert_array_equal(base_i["ee_pose"], base["ee_pose"])
-    np.testing.assert_array_equal(human_i["phase"], [PHASE_INSERT] * 6)
-    np.testing.assert_array_equal(human_i["ee_pose"][:, 0], np.arange(12, 18))
+    for base_i, human_i in (_split(ep, meta, "insert"), _split(ep, meta)):  # insert: the default
+        np.testing.assert_array_equal(base_i["ee_pose"], base["ee_pose"])
+        np.testing.assert_array_equal(human_i["phase"], [PHASE_INSERT] * 6)
+        np.testing.assert_array_equal(human_i["ee_pose"][:, 0], np.arange(12, 18))
 
 
 def test_split_bad_start_and_a_correction_without_insertion() -> None:
@@ -37,8 +37,10 @@ def test_split_bad_start_and_a_correction_without_insertion() -> None:
 
 def test_round_config_and_tag_carry_where_the_demonstration_starts() -> None:
     regions = ("pre", "transition", "human", "post")
-    assert residual_tag(regions, 20) == "n20_pre-transition-human-post"  # the paper's: existing runs keep their names
-    assert residual_tag(regions, 20, "insert") == "n20_pre-transition-human-post_from-insert"
-    assert RoundConfig("usb", "p.pt", "out", human_from="insert").human_from == "insert"
+    assert residual_tag(regions, 20) == "n20_pre-transition-human-post"  # the paper's (from the insertion step)
+    assert residual_tag(regions, 20, "insert") == "n20_pre-transition-human-post"
+    assert residual_tag(regions, 20, "approach") == "n20_pre-transition-human-post_from-approach"
+    assert RoundConfig("usb", "p.pt", "out").human_from == "insert"
+    assert RoundConfig("usb", "p.pt", "out", human_from="approach").human_from == "approach"
     with pytest.raises(ValueError, match="human_from"):
         RoundConfig("usb", "p.pt", "out", human_from="settle")

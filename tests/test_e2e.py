@@ -43,6 +43,7 @@ def test_tiny_loop_end_to_end(tmp_path):
     assert meta["alarm_step"] == 1 and ep["intervention"][meta["n_rollout"]:].all()
     res_store = EpisodeStore.open(next((tmp_path / "round").glob("residual_*.zarr")))
     assert len(res_store) == 1 and set(res_store.get_episode(0)["phase"]) >= {2}  # human-region samples
+    _check_human_from(corr, res_store, tmp_path)
     summary = json.loads(next((tmp_path / "round").glob("round_*.json")).read_text())
     assert summary["interventions"]["interventions"] == 1 and summary["eval"]["seeds"] == [100_000]
     assert 0.0 <= summary["success_rate"] <= 1.0
@@ -61,6 +62,24 @@ def test_tiny_loop_end_to_end(tmp_path):
     assert s2["round"] == 2 and s2["rollout_residual"] == summary["residual"] and len(s2["residual_data"]) == 2
     assert len(EpisodeStore.open(tmp_path / "round" / "corrections.zarr")) == 1  # round 1 untouched
     assert json.loads(next((tmp_path / "round").glob("round_*.json")).read_text())["interventions"]["rollouts"] == 1
+
+
+def _check_human_from(corr, res_store, tmp_path):
+    """X_h starts at the first insertion step by default; from the approach pose it also holds the settle hold,
+    so more human-region samples; a store built with one start refuses to be appended with the other."""
+    from terdagger.data import StoreError
+    from terdagger.experiments.dagger import build_residual_store
+
+    m = res_store.meta
+    assert m["human_from"] == "insert"
+    with pytest.raises(StoreError):
+        build_residual_store(corr.path, res_store.path, m["n_points"], tuple(m["regions"]), human_from="approach")
+    assert len(EpisodeStore.open(res_store.path)) == 1  # nothing appended
+    approach = build_residual_store(corr.path, tmp_path / "approach.zarr", m["n_points"], tuple(m["regions"]),
+                                    human_from="approach")
+    assert approach.meta["human_from"] == "approach"
+    n_human = [int((s.get_episode(0)["phase"] == 2).sum()) for s in (res_store, approach)]
+    assert n_human[1] > n_human[0], n_human
 
 
 def test_reproduce_tiny_end_to_end(tmp_path):

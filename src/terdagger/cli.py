@@ -220,9 +220,10 @@ def build_parser(full_train: bool = True) -> argparse.ArgumentParser:
     dg.add_argument("--n-points", type=int, default=20, help="N, the edited segment length")
     dg.add_argument("--regions", nargs="+", default=["pre", "transition", "human", "post"])
     dg.add_argument("--residual-epochs", type=int, default=None)
-    dg.add_argument("--human-from", choices=["approach", "insert"], default="approach",
-                    help="where the human demonstration X_h starts: the approach pose (the paper; the simulated "
-                         "human's settle hold included) or its first insertion step (see docs/dagger.md)")
+    dg.add_argument("--human-from", choices=["insert", "approach"], default="insert",
+                    help="where the human demonstration X_h starts: its first insertion step (the paper's "
+                         "interpolation from 8 cm above the target) or the approach pose, the simulated human's "
+                         "settle hold included (see docs/dagger.md)")
     dg.add_argument("--set", dest="overrides", action="append", type=_key_value, default=None,
                     metavar="KEY=VALUE", help="override a residual config field")
     dg.add_argument("--eval-episodes", type=int, default=50)

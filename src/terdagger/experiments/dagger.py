@@ -9,7 +9,7 @@ One round (the paper does one; ``RoundConfig.rounds`` repeats it, see ``run_roun
      anticipated (the plug within 5 mm of the socket top while laterally outside the capture range, or the
      episode nearly out of time).
   2. ``build_residual_store``: per correction, ``terdagger.editing.residual_samples`` over the base rollout
-     (poses, A_hat_{t+1}) and the human demonstration (the part from the approach pose on, with the base policy
+     (poses, A_hat_{t+1}) and the human demonstration (from its first insertion step on, ``_split``; the base policy
      re-evaluated on its observations under the same receding-horizon scheme), with images taken from the
      row each sample's state came from.
   3. ``build_corrected_store``: per correction, the corrected trajectory X_correct as a demonstration episode
@@ -211,13 +211,19 @@ def rollout_stats(corrections_path: str | Path) -> dict:
     }
 
 
-HUMAN_FROM = ("approach", "insert")
+HUMAN_FROM = ("insert", "approach")
+# The paper's simulated corrective demonstration "interpolates from 8 cm above the correct target to the final
+# pose": X_h starts at the first insertion step. "approach" also keeps the simulated human's 0.3 s settle hold at
+# the approach pose, where the hand is still braking (~7 N measured, labelled ~6 mm up and sideways against the
+# base): results/cpu/diagnostics/README.md measured the full residual at 28 % (usb) / 8 % (two_pin) with it and
+# 50 % / 22 % without it.
+DEFAULT_HUMAN_FROM = "insert"
 
 
-def _split(ep: dict, meta: dict, human_from: str = "approach") -> tuple[dict, dict]:
-    """The base rollout and the human demonstration of one correction. ``human_from="approach"`` (the default):
-    the demonstration from the approach pose on, its settle hold included; ``"insert"``: from the first
-    insertion step on (the settle hold at the approach pose dropped)."""
+def _split(ep: dict, meta: dict, human_from: str = DEFAULT_HUMAN_FROM) -> tuple[dict, dict]:
+    """The base rollout and the human demonstration of one correction. ``human_from="insert"`` (the default):
+    the demonstration from its first insertion step on, as the paper's interpolation from 8 cm above the
+    target; ``"approach"``: from the approach pose on, the simulated human's settle hold there included."""
     if human_from not in HUMAN_FROM:
         raise ValueError(f"human_from must be one of {HUMAN_FROM}, got {human_from!r}")
     n_b = meta["n_rollout"]
@@ -233,11 +239,12 @@ def _split(ep: dict, meta: dict, human_from: str = "approach") -> tuple[dict, di
 
 
 def build_residual_store(corrections: str | Path, out: str | Path, n_points: int = 20,
-                         regions=("pre", "transition", "human", "post"), human_from: str = "approach") -> EpisodeStore:
+                         regions=("pre", "transition", "human", "post"),
+                         human_from: str = DEFAULT_HUMAN_FROM) -> EpisodeStore:
     """Residual training samples (the paper's four regions, or a subset) from a corrections store.
 
-    ``human_from``: where the human demonstration X_h starts (``_split``): at the approach pose (the paper's
-    corrective demonstration, with the simulated human's 0.3 s settle hold), or at the first insertion step.
+    ``human_from``: where the human demonstration X_h starts (``_split``): at its first insertion step (the
+    paper's corrective demonstration, the default) or at the approach pose (the settle hold included).
 
     In a later round the rollout ran base + the previous residual; its pre-deviation steps were right as
     executed, so their label is the executed residual ``A_exec ⊖ Â`` (in round 1 that is the paper's 0).
@@ -246,9 +253,7 @@ def build_residual_store(corrections: str | Path, out: str | Path, n_points: int
     src = EpisodeStore.open(corrections)
     executed_residual = bool(src.meta.get("residual"))
     meta = {"task": src.meta["task"], "fps": 50, "kind": "residual", "n_points": int(n_points),
-            "regions": list(regions), "corrections": str(corrections)}
-    if human_from != "approach":  # recorded when not the default (stores built before the option stay compatible)
-        meta["human_from"] = human_from
+            "regions": list(regions), "corrections": str(corrections), "human_from": human_from}
     extra = {"base_action": pose_key("base action A_hat_{t+1}"), "residual": float_key(6, "float64", "dA_{t+1}")}
     out_store = EpisodeStore.create(out, meta=meta, image_hw=src.image_hw, extra_keys=extra, exist_ok=True)
     for i in range(len(out_store), len(src)):
@@ -275,16 +280,18 @@ def build_residual_store(corrections: str | Path, out: str | Path, n_points: int
     return out_store
 
 
-def build_corrected_store(corrections: str | Path, out: str | Path, n_points: int = 20) -> EpisodeStore:
+def build_corrected_store(corrections: str | Path, out: str | Path, n_points: int = 20,
+                          human_from: str = DEFAULT_HUMAN_FROM) -> EpisodeStore:
     """X_correct = [x_b[0..s-1], edited segment, x_h[1..]] of every correction, as demonstration episodes:
-    observation i is the rollout's for i <= k*, the human's (i - k*) after; action i = X_correct[i + 1]."""
+    observation i is the rollout's for i <= k*, the human's (i - k*) after; action i = X_correct[i + 1].
+    ``human_from``: where x_h starts, as in :func:`build_residual_store`."""
     src = EpisodeStore.open(corrections)
     meta = {"task": src.meta["task"], "fps": 50, "kind": "corrected", "n_points": int(n_points),
-            "corrections": str(corrections)}
+            "corrections": str(corrections), "human_from": human_from}
     out_store = EpisodeStore.create(out, meta=meta, image_hw=src.image_hw, exist_ok=True)
     for i in range(len(out_store), len(src)):
         ep = src.get_episode(i)
-        b, h = _split(ep, src.episode_meta(i))
+        b, h = _split(ep, src.episode_meta(i), human_from)
         ct = correct_trajectory(b["ee_pose"], h["ee_pose"], n_points=n_points)
         k = ct.k_star
         X = np.asarray(ct.poses)
@@ -313,10 +320,10 @@ def build_takeover_store(corrections: str | Path, out: str | Path) -> EpisodeSto
     return out_store
 
 
-def residual_tag(regions, n_points: int, human_from: str = "approach") -> str:
-    """Name of a residual variant's store / run: ``n20_pre-transition-human-post`` (``..._from-insert`` when the
-    human demonstration starts at its first insertion step)."""
-    return f"n{n_points}_" + "-".join(regions) + ("" if human_from == "approach" else f"_from-{human_from}")
+def residual_tag(regions, n_points: int, human_from: str = DEFAULT_HUMAN_FROM) -> str:
+    """Name of a residual variant's store / run: ``n20_pre-transition-human-post`` (``..._from-approach`` when the
+    human demonstration starts at the approach pose, not the default)."""
+    return f"n{n_points}_" + "-".join(regions) + ("" if human_from == DEFAULT_HUMAN_FROM else f"_from-{human_from}")
 
 
 def region_subsets() -> list[tuple[str, ...]]:
@@ -380,7 +387,7 @@ class RoundConfig:
     workers: int = 1
     human: HumanModel = field(default_factory=HumanModel)
     rounds: int = 1
-    human_from: str = "approach"  # where X_h starts: the approach pose (the paper) or the first insertion step
+    human_from: str = DEFAULT_HUMAN_FROM  # where X_h starts: the first insertion step (the paper) or the approach pose
 
     def __post_init__(self) -> None:
         if self.rounds < 1:

@@ -20,6 +20,7 @@ import numpy as np
 
 from terdagger.editing import REGIONS
 from terdagger.experiments.dagger import (
+    DEFAULT_HUMAN_FROM,
     CollectConfig,
     build_corrected_store,
     build_residual_store,
@@ -228,7 +229,7 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
         return r.to_json()
 
     summary: dict = {"profile": cfg.profile, "table1": {}, "table4": {}, "table5": {}, "table6": {}, "detection": {},
-                     "interventions": {}, "paper": PAPER}
+                     "interventions": {}, "paper": PAPER, "human_from": DEFAULT_HUMAN_FROM}
     for task in cfg.tasks:
         T = work / task
         console.rule(f"{task}")
@@ -450,6 +451,12 @@ def _with_ci(summary: dict, task: str, method: str) -> str:
 def report_markdown(summary: dict, res_dir: Path) -> str:
     L = [f"# TER-DAgger reproduction ({summary['profile']} profile)", "",
          "Success rates over the evaluation trials [95 % Wilson interval]; the paper's number in parentheses.", ""]
+    # summaries written before X_h's start was recorded used the approach pose (the settle hold included)
+    human_from = summary.get("human_from", "approach")
+    L += [f"Human demonstrations X_h (residual samples, X_correct) start at: **{human_from}** "
+          + ("(the first insertion step, as the paper's interpolation from 8 cm above the target)."
+             if human_from == "insert" else "(the approach pose, the simulated human's 0.3 s settle hold included)."),
+          ""]
     if not summary.get("complete", True):
         L += ["**Partial report**: cells marked – are stages not finished yet (rerun `terdagger reproduce`).", ""]
     tasks = list(summary["table1"])
