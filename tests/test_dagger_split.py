@@ -1,6 +1,8 @@
 """Where a correction's human demonstration starts (``_split``, ``--human-from``): the approach pose or the first
 insertion step."""
 
+import argparse
+
 import numpy as np
 import pytest
 
@@ -44,3 +46,22 @@ def test_round_config_and_tag_carry_where_the_demonstration_starts() -> None:
     assert RoundConfig("usb", "p.pt", "out", human_from="approach").human_from == "approach"
     with pytest.raises(ValueError, match="human_from"):
         RoundConfig("usb", "p.pt", "out", human_from="settle")
+
+
+def test_a_bad_start_fails_before_any_store_is_written(tmp_path) -> None:
+    from terdagger.experiments.dagger import build_corrected_store, build_residual_store
+
+    for build in (build_residual_store, build_corrected_store):
+        out = tmp_path / f"{build.__name__}.zarr"
+        with pytest.raises(ValueError, match="human_from"):
+            build(tmp_path / "no_corrections.zarr", out, 20, human_from="settle")
+        assert not out.exists()
+
+
+def test_the_cli_offers_the_starts_the_library_knows() -> None:
+    from terdagger.cli import build_parser
+    from terdagger.experiments.dagger import DEFAULT_HUMAN_FROM, HUMAN_FROM
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    opt = next(a for a in sub.choices["dagger"]._actions if a.dest == "human_from")
+    assert tuple(opt.choices) == HUMAN_FROM and opt.default == DEFAULT_HUMAN_FROM

@@ -220,6 +220,7 @@ def build_parser(full_train: bool = True) -> argparse.ArgumentParser:
     dg.add_argument("--n-points", type=int, default=20, help="N, the edited segment length")
     dg.add_argument("--regions", nargs="+", default=["pre", "transition", "human", "post"])
     dg.add_argument("--residual-epochs", type=int, default=None)
+    # experiments.dagger.HUMAN_FROM / DEFAULT_HUMAN_FROM, spelled out to keep --help free of heavy imports
     dg.add_argument("--human-from", choices=["insert", "approach"], default="insert",
                     help="where the human demonstration X_h starts: its first insertion step (the paper's "
                          "interpolation from 8 cm above the target) or the approach pose, the simulated human's "

@@ -220,12 +220,16 @@ HUMAN_FROM = ("insert", "approach")
 DEFAULT_HUMAN_FROM = "insert"
 
 
+def _check_human_from(human_from: str) -> None:
+    if human_from not in HUMAN_FROM:
+        raise ValueError(f"human_from must be one of {HUMAN_FROM}, got {human_from!r}")
+
+
 def _split(ep: dict, meta: dict, human_from: str = DEFAULT_HUMAN_FROM) -> tuple[dict, dict]:
     """The base rollout and the human demonstration of one correction. ``human_from="insert"`` (the default):
     the demonstration from its first insertion step on, as the paper's interpolation from 8 cm above the
     target; ``"approach"``: from the approach pose on, the simulated human's settle hold there included."""
-    if human_from not in HUMAN_FROM:
-        raise ValueError(f"human_from must be one of {HUMAN_FROM}, got {human_from!r}")
+    _check_human_from(human_from)
     n_b = meta["n_rollout"]
     s = n_b + meta["demo_start"]
     if human_from == "insert":
@@ -250,6 +254,7 @@ def build_residual_store(corrections: str | Path, out: str | Path, n_points: int
     executed, so their label is the executed residual ``A_exec ⊖ Â`` (in round 1 that is the paper's 0).
     The other regions are labelled against the base action, as in round 1.
     """
+    _check_human_from(human_from)  # before anything is written
     src = EpisodeStore.open(corrections)
     executed_residual = bool(src.meta.get("residual"))
     meta = {"task": src.meta["task"], "fps": 50, "kind": "residual", "n_points": int(n_points),
@@ -285,6 +290,7 @@ def build_corrected_store(corrections: str | Path, out: str | Path, n_points: in
     """X_correct = [x_b[0..s-1], edited segment, x_h[1..]] of every correction, as demonstration episodes:
     observation i is the rollout's for i <= k*, the human's (i - k*) after; action i = X_correct[i + 1].
     ``human_from``: where x_h starts, as in :func:`build_residual_store`."""
+    _check_human_from(human_from)  # before anything is written
     src = EpisodeStore.open(corrections)
     meta = {"task": src.meta["task"], "fps": 50, "kind": "corrected", "n_points": int(n_points),
             "corrections": str(corrections), "human_from": human_from}
@@ -392,8 +398,7 @@ class RoundConfig:
     def __post_init__(self) -> None:
         if self.rounds < 1:
             raise ValueError(f"rounds must be >= 1, got {self.rounds}")
-        if self.human_from not in HUMAN_FROM:
-            raise ValueError(f"human_from must be one of {HUMAN_FROM}, got {self.human_from!r}")
+        _check_human_from(self.human_from)
 
 
 def round_dir(out: str | Path, r: int) -> Path:
