@@ -88,6 +88,41 @@ def test_plans_and_split_are_seeded(data):
         ds.plan("random", np.random.default_rng(0))
 
 
+def _region_store(path, phases_per_episode):
+    """A residual store whose episodes carry the given region codes in ``phase``."""
+    from terdagger.data import float_key, pose_key
+    from terdagger.training.synthetic import synthetic_episode
+
+    rng = np.random.default_rng(7)
+    extra = {"base_action": pose_key("A_hat"), "residual": float_key(6, "float64", "dA")}
+    with EpisodeStore.create(path, meta={"task": "synthetic", "fps": 50}, image_hw=HW, extra_keys=extra) as store:
+        for phases in phases_per_episode:
+            ep = synthetic_episode(rng, len(phases), HW, residual=True)
+            ep["phase"] = np.asarray(phases, np.int8)
+            store.add_episode(ep)
+    return EpisodeStore.open(path)
+
+
+def test_region_plan_balances_the_regions(data, tmp_path):
+    # 2 episodes, 30 steps: region 0 x 16, region 1 x 2, region 2 x 10, region 3 x 2 (a residual store's skew)
+    phases = [[0] * 8 + [1] + [2] * 5 + [3], [0] * 8 + [1] + [2] * 5 + [3]]
+    store = _region_store(tmp_path / "regions.zarr", phases)
+    ds = ResidualDataset([store], all_episodes([store]), ("front", "wrist"), HW)
+    plan = ds.plan("region", np.random.default_rng(3))
+    assert len(plan) == 30  # as many items as a "step" epoch
+    codes = np.array([phases[k][s] for k, s in plan])
+    assert np.bincount(codes).tolist() == [8, 8, 7, 7]  # equal shares (30 = 8 + 8 + 7 + 7)
+    assert plan == ds.plan("region", np.random.default_rng(3)) != ds.plan("region", np.random.default_rng(4))
+    assert all(0 <= s < 15 for _, s in plan)
+    chunk = EpisodeStore.open(data["chunk"])
+    with pytest.raises(DatasetError, match="region labels"):
+        ChunkDataset([chunk], all_episodes([chunk]), ("front", "wrist"), HW, chunk_size=6).plan(
+            "region", np.random.default_rng(0))
+    cfg = tiny_train_config("residual", [str(tmp_path / "regions.zarr")], tmp_path / "run", epochs=1,
+                            sampling="region", val_frac=0.0)
+    assert load_policy(train(cfg)).type == "residual"
+
+
 def test_datasets_name_missing_keys(data):
     chunk = EpisodeStore.open(data["chunk"])
     with pytest.raises(DatasetError, match=r"lacks keys \['base_action', 'residual'\]"):

@@ -68,8 +68,8 @@ def add_train_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     p.add_argument("--init", metavar="CKPT", help="fine-tune from this checkpoint (its architecture and statistics)")
     p.add_argument("--seed", type=int, default=0, help="seed of the split, sampling and initialisation (default: 0)")
     p.add_argument("--val-frac", type=float, default=0.1, help="fraction of episodes for validation (default: 0.1)")
-    p.add_argument("--sampling", choices=SAMPLINGS, help="epoch = one start per episode / every step "
-                   "(default: episode; step for residual)")
+    p.add_argument("--sampling", choices=SAMPLINGS, help="epoch = one start per episode / every step / "
+                   "every region in equal shares (residual stores) (default: episode; step for residual)")
     p.add_argument("--items-per-epoch", type=_positive_int, metavar="N",
                    help="cap an epoch at N random samples, fresh each epoch (default: the profile's; cpu residual 2048)")
     p.add_argument("--checkpoint-every", type=_positive_int, metavar="EPOCHS", help="checkpoint period (profile)")

@@ -32,7 +32,8 @@ from torch.utils.data import Dataset
 
 CHUNK_KEYS = ("ee_pose", "ee_wrench", "action")
 RESIDUAL_KEYS = ("ee_pose", "base_action", "residual")
-SAMPLINGS = ("episode", "step")
+SAMPLINGS = ("episode", "step", "region")
+REGION_KEY = "phase"  # residual stores: the sample's region code (terdagger.editing.REGIONS index)
 
 
 class EpisodeSource(Protocol):
@@ -132,14 +133,21 @@ class _EpisodeDataset(Dataset):
 
     def plan(self, sampling: str, rng: np.random.Generator) -> list[tuple[int, int]]:
         """Items of one epoch: ``episode`` = one random start per episode (ACT's epoch), ``step`` =
-        every step of every episode once; shuffled."""
+        every step of every episode once, ``region`` = as many items as ``step``, drawn with replacement
+        in equal shares from each region present (residual stores only); shuffled."""
         if sampling == "episode":
             items = [(k, int(rng.integers(0, t))) for k, t in enumerate(self.lengths)]
         elif sampling == "step":
             items = [(k, s) for k, t in enumerate(self.lengths) for s in range(int(t))]
+        elif sampling == "region":
+            return self._region_plan(rng)
         else:
             raise ValueError(f"sampling must be one of {SAMPLINGS}, got {sampling!r}")
         return [items[i] for i in rng.permutation(len(items))]
+
+    def _region_plan(self, rng: np.random.Generator) -> list[tuple[int, int]]:
+        raise DatasetError(f"sampling 'region' needs region labels: {type(self).__name__} has none "
+                           f"(residual stores carry them in {REGION_KEY!r})")
 
     def fixed_plan(self, per_episode: int) -> list[tuple[int, int]]:
         """Deterministic items (for validation): ``per_episode`` evenly spaced starts per episode."""
@@ -187,6 +195,28 @@ class ResidualDataset(_EpisodeDataset):
     """Samples for the residual policy from stores with ``front, wrist, ee_pose, base_action, residual``."""
 
     lowdim_keys = RESIDUAL_KEYS
+
+    def _region_plan(self, rng: np.random.Generator) -> list[tuple[int, int]]:
+        """Region-balanced epoch: the regions differ in size by up to ~8x (e.g. 55 % human demonstration,
+        7 % transition steps), and with ``step`` sampling the small ones barely move the loss."""
+        missing = [j for j, src in enumerate(self.sources) if REGION_KEY not in src.keys]
+        if missing:
+            raise DatasetError(f"sampling 'region' needs the {REGION_KEY!r} key (the sample's region) in every "
+                               f"residual store; source(s) {missing} lack it")
+        if not hasattr(self, "_codes"):
+            self._codes = [np.asarray(self.sources[j].array(REGION_KEY)[self.sources[j].episode_slice(i)]).reshape(-1)
+                           for j, i in self.episodes]  # per episode: (T,) region code
+        codes = self._codes
+        k_all = np.concatenate([np.full(len(c), k) for k, c in enumerate(codes)])
+        s_all = np.concatenate([np.arange(len(c)) for c in codes])
+        c_all = np.concatenate(codes)
+        regions = np.unique(c_all)
+        total = len(c_all)
+        share = [total // len(regions) + (1 if r < total % len(regions) else 0) for r in range(len(regions))]
+        picks = np.concatenate([rng.choice(np.flatnonzero(c_all == code), size=n, replace=True)
+                                for code, n in zip(regions, share)])
+        picks = picks[rng.permutation(len(picks))]
+        return [(int(k_all[i]), int(s_all[i])) for i in picks]
 
     def stat_arrays(self) -> dict[str, np.ndarray]:
         arrays = super().stat_arrays()
