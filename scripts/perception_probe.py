@@ -3,13 +3,14 @@
 Builds a residual-format store from demonstration / corrections stores in which the label is the lateral offset
 ``dA = (0, y_socket - y_tcp, 0, 0, 0, 0)`` [m] of every ``--stride``-th step (the socket's y from the
 episode's seed, the TCP's y from ``ee_pose``), then trains the cpu-profile residual on it with
-``terdagger train`` like any residual. ``x_t`` is one of the residual's inputs, so the only way to the
-label is the socket's position in the images: the validation error of this run is how well this encoder at
+``terdagger train`` like any residual. ``x_t`` is one of the residual's inputs and its other one,
+``A_hat``, is set to ``x_t`` (a demonstration's action heads for the socket and would leak it), so the only
+way to the label is the socket's position in the images: the validation error of this run is how well this encoder at
 this resolution localises the socket, the same information the base and the residual need to insert.
 
     python scripts/perception_probe.py build runs/exp/usb_probe.zarr runs/cpu/usb/demos.zarr \
         runs/cpu/usb/ter/corrections.zarr --stride 4
-    terdagger train --policy residual --profile cpu --data runs/exp/usb_probe.zarr --out runs/exp/usb_probe
+    terdagger train --policy residual --profile cpu --data runs/exp/usb_probe.zarr --out runs/exp/usb_probe --epochs 20
     python scripts/perception_probe.py eval runs/exp/usb_probe.zarr runs/exp/usb_probe/last.pt
 (the validation episodes of the training split: the lateral offset's error [mm] by height above the socket
 and by misalignment. In the demonstrations the plug is aligned whenever it is near the socket; the
@@ -32,7 +33,7 @@ def build(sources: list[str], out: str, stride: int) -> None:
     if len(tasks) != 1:
         raise SystemExit(f"the sources hold different tasks: {sorted(tasks)}")
     env = make_env(tasks.pop())
-    extra = {"base_action": pose_key("here: A_t of the source"), "residual": float_key(6, "float64", "label")}
+    extra = {"base_action": pose_key("here: x_t (carries nothing)"), "residual": float_key(6, "float64", "label")}
     meta = {"task": srcs[0].meta["task"], "fps": 50,
             "kind": "perception_probe", "sources": list(sources), "stride": stride}
     dst = EpisodeStore.create(out, meta=meta, image_hw=srcs[0].image_hw, extra_keys=extra)
@@ -45,7 +46,7 @@ def build(sources: list[str], out: str, stride: int) -> None:
             steps = {k: v[::stride] for k, v in ep.items() if k in dst.specs}
             label = np.zeros((len(steps["ee_pose"]), 6))
             label[:, 1] = y_socket - steps["ee_pose"][:, 1]
-            steps["base_action"] = steps["action"]
+            steps["base_action"] = steps["ee_pose"]  # no information: a source's action may lead to the socket
             steps["residual"] = label
             steps["phase"] = np.zeros(len(label), np.int8)
             dst.add_episode(steps, {"seed": seed, "y_socket_m": y_socket, "source": j, "episode": i,

@@ -197,8 +197,8 @@ class ResidualDataset(_EpisodeDataset):
     lowdim_keys = RESIDUAL_KEYS
 
     def _region_plan(self, rng: np.random.Generator) -> list[tuple[int, int]]:
-        """Region-balanced epoch: the regions differ in size by up to ~8x (e.g. 55 % human demonstration,
-        7 % transition steps), and with ``step`` sampling the small ones barely move the loss."""
+        """Region-balanced epoch: the regions differ in size by ~10x (the cpu reproduction's stores: 53-56 %
+        human demonstration, 5-6 % transition samples), so with ``step`` sampling the small ones weigh little."""
         missing = [j for j, src in enumerate(self.sources) if REGION_KEY not in src.keys]
         if missing:
             raise DatasetError(f"sampling 'region' needs the {REGION_KEY!r} key (the sample's region) in every "
