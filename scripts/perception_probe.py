@@ -32,10 +32,10 @@ def build(sources: list[str], out: str, stride: int) -> None:
     tasks = {s.meta["task"] for s in srcs}
     if len(tasks) != 1:
         raise SystemExit(f"the sources hold different tasks: {sorted(tasks)}")
-    env = make_env(tasks.pop())
+    task = tasks.pop()
+    env = make_env(task)
     extra = {"base_action": pose_key("here: x_t (carries nothing)"), "residual": float_key(6, "float64", "label")}
-    meta = {"task": srcs[0].meta["task"], "fps": 50,
-            "kind": "perception_probe", "sources": list(sources), "stride": stride}
+    meta = {"task": task, "fps": 50, "kind": "perception_probe", "sources": list(sources), "stride": stride}
     dst = EpisodeStore.create(out, meta=meta, image_hw=srcs[0].image_hw, extra_keys=extra)
     for j, src in enumerate(srcs):
         for i in tqdm(range(len(src)), desc=f"probe store <- {sources[j]}"):

@@ -23,6 +23,7 @@ Residual sample at step ``s`` (stores from ``terdagger.editing.residual_samples`
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import cached_property
 from typing import Any, Protocol
 
 import numpy as np
@@ -196,20 +197,19 @@ class ResidualDataset(_EpisodeDataset):
 
     lowdim_keys = RESIDUAL_KEYS
 
+    @cached_property
+    def _region_items(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every step's ``(episode, step, region code)``, read once (only ``region`` sampling needs them)."""
+        _require_keys(self.sources, (REGION_KEY,), "sampling 'region'")
+        codes = [np.asarray(self.sources[j].array(REGION_KEY)[self.sources[j].episode_slice(i)]).reshape(-1)
+                 for j, i in self.episodes]  # per episode: (T,) region code
+        return (np.concatenate([np.full(len(c), k) for k, c in enumerate(codes)]),
+                np.concatenate([np.arange(len(c)) for c in codes]), np.concatenate(codes))
+
     def _region_plan(self, rng: np.random.Generator) -> list[tuple[int, int]]:
         """Region-balanced epoch: the regions differ in size by ~10x (the cpu reproduction's stores: 53-56 %
         human demonstration, 5-6 % transition samples), so with ``step`` sampling the small ones weigh little."""
-        missing = [j for j, src in enumerate(self.sources) if REGION_KEY not in src.keys]
-        if missing:
-            raise DatasetError(f"sampling 'region' needs the {REGION_KEY!r} key (the sample's region) in every "
-                               f"residual store; source(s) {missing} lack it")
-        if not hasattr(self, "_codes"):
-            self._codes = [np.asarray(self.sources[j].array(REGION_KEY)[self.sources[j].episode_slice(i)]).reshape(-1)
-                           for j, i in self.episodes]  # per episode: (T,) region code
-        codes = self._codes
-        k_all = np.concatenate([np.full(len(c), k) for k, c in enumerate(codes)])
-        s_all = np.concatenate([np.arange(len(c)) for c in codes])
-        c_all = np.concatenate(codes)
+        k_all, s_all, c_all = self._region_items
         regions = np.unique(c_all)
         total = len(c_all)
         share = [total // len(regions) + (1 if r < total % len(regions) else 0) for r in range(len(regions))]
