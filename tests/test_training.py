@@ -123,6 +123,36 @@ def test_region_plan_balances_the_regions(data, tmp_path):
     assert load_policy(train(cfg)).type == "residual"
 
 
+def test_aux_offset_target_is_the_demonstration_end_minus_the_base_action(data, tmp_path):
+    phases = [[0] * 4 + [1] + [2] * 6 + [3] * 3, [0] * 3 + [2] * 4 + [3] * 2]
+    store = _region_store(tmp_path / "aux.zarr", phases)
+    ds = ResidualDataset([store], all_episodes([store]), ("front", "wrist"), HW, aux_offset=True)
+    for k, ph in enumerate(phases):
+        ep = store.get_episode(k)
+        end = ep["ee_pose"][np.flatnonzero(np.asarray(ph) == 2)[-1], :2]  # the last human-region pose
+        for s in (0, len(ph) - 1):
+            np.testing.assert_allclose(ds[(k, s)]["aux_offset"].numpy(), end - ep["base_action"][s, :2], atol=1e-6)
+    assert "aux_offset" not in ResidualDataset([store], all_episodes([store]), ("front", "wrist"), HW)[(0, 0)]
+    no_human = _region_store(tmp_path / "no_human.zarr", [[0] * 5 + [3] * 3])
+    with pytest.raises(DatasetError, match="no human-region samples"):
+        ResidualDataset([no_human], all_episodes([no_human]), ("front", "wrist"), HW, aux_offset=True)
+    # the auxiliary loss is added with its weight, trains the aux head, and the executed residual ignores it
+    cfg = tiny_train_config("residual", [str(tmp_path / "aux.zarr")], tmp_path / "run", epochs=2, val_frac=0.0)
+    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, aux_offset_weight=0.5))
+    pol = load_policy(train(cfg))
+    model = pol.model
+    assert model.aux_head is not None and model.aux_head.weight.abs().sum() > 0
+    batch = {k: torch.stack([ds[(0, s)][k] for s in range(4)]) for k in ("images", "ee_pose", "base_action",
+                                                                      "residual", "aux_offset")}
+    with torch.no_grad():
+        out = model.compute_loss(batch)
+    torch.testing.assert_close(out["loss"], out["residual_l1"] + 0.5 * out["aux_offset_l1"])
+    with pytest.raises(KeyError, match="aux_offset"):
+        model.compute_loss({k: v for k, v in batch.items() if k != "aux_offset"})
+    with pytest.raises(PolicyConfigError, match="aux_offset_weight"):
+        dataclasses.replace(cfg.policy, aux_offset_weight=-1.0)
+
+
 def test_datasets_name_missing_keys(data):
     chunk = EpisodeStore.open(data["chunk"])
     with pytest.raises(DatasetError, match=r"lacks keys \['base_action', 'residual'\]"):

@@ -166,10 +166,16 @@ class ResidualConfig:
     # exceed 30 mm (the base policy misses by centimetres), so 5 mm made large errors uncorrectable.
     max_dp_m: float = 0.03
     max_dr_rad: float = 0.05  # run-time bound on |dr| [rad]
+    # Not in the paper (0 = the paper's loss): weight of an auxiliary L1 loss on a second head that predicts
+    # the lateral offset p^h_end,xy - A_hat_xy of the correction's end pose (the plug in the socket) from the
+    # same encoder output; it only shapes the features, the executed residual is the main head's.
+    aux_offset_weight: float = 0.0
 
     def __post_init__(self) -> None:
         _check_common_vision(self)
         _check_positive_int("n_layers", self.n_layers)
+        _check(isinstance(self.aux_offset_weight, (int, float)) and self.aux_offset_weight >= 0,
+               f"aux_offset_weight must be >= 0, got {self.aux_offset_weight!r}")
         _check(isinstance(self.max_dp_m, (int, float)) and self.max_dp_m > 0,
                f"max_dp_m must be > 0 [m], got {self.max_dp_m!r}")
         _check(isinstance(self.max_dr_rad, (int, float)) and self.max_dr_rad > 0,

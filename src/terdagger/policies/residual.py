@@ -5,6 +5,9 @@
     dA     = Linear(out[:, 0]) * residual_scale  = [dp (3) m, dr (3) rad]                   # (B, 6)
 
 The output layer is zero-initialised, so an untrained residual returns exactly ``dA = 0``.
+With ``aux_offset_weight > 0`` (not in the paper) a second head on the same ``out[:, 0]`` predicts the
+lateral offset ``p^h_end,xy - A_hat_xy`` of the correction's end pose, scaled like ``dp_xy``; its L1 loss,
+times the weight, is added to the residual's. The executed residual never reads it.
 Composition (world frame): ``p = p_base + dp``, ``q = exp(dr) * q_base`` (:func:`compose_residual`).
 """
 
@@ -37,10 +40,10 @@ class ResidualModel(nn.Module):
         self.head = nn.Linear(d, 6)
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
+        self.aux_head = nn.Linear(d, 2) if c.aux_offset_weight > 0 else None
 
-    def forward_normalized(self, images: torch.Tensor, ee_pose: torch.Tensor,
-                           base_action: torch.Tensor) -> torch.Tensor:
-        """Raw inputs ``(B, K, ...), (B, 7), (B, 7)`` -> normalised residual ``(B, 6)``."""
+    def _encode(self, images: torch.Tensor, ee_pose: torch.Tensor, base_action: torch.Tensor) -> torch.Tensor:
+        """Raw inputs ``(B, K, ...), (B, 7), (B, 7)`` -> the CLS token's output ``(B, D)``."""
         nz = self.normalizer
         b = ee_pose.shape[0]
         state = torch.stack([self.pose_proj(nz.normalize("ee_pose", ee_pose)),
@@ -48,18 +51,30 @@ class ResidualModel(nn.Module):
         state = torch.cat([self.cls_token.expand(b, -1, -1), state], dim=1) + self.state_pos[None]  # (B, 3, D)
         img_tokens, img_pos = self.images(images)  # (B, Si, D), (Si, D)
         out = self.encoder(torch.cat([state, img_tokens + img_pos[None]], dim=1))  # (B, 3+Si, D)
-        return self.head(out[:, 0])  # (B, 6)
+        return out[:, 0]
+
+    def forward_normalized(self, images: torch.Tensor, ee_pose: torch.Tensor,
+                           base_action: torch.Tensor) -> torch.Tensor:
+        """Raw inputs ``(B, K, ...), (B, 7), (B, 7)`` -> normalised residual ``(B, 6)``."""
+        return self.head(self._encode(images, ee_pose, base_action))  # (B, 6)
 
     def predict(self, images: torch.Tensor, ee_pose: torch.Tensor, base_action: torch.Tensor) -> torch.Tensor:
         """Unbounded residual ``[dp m, dr rad]`` ``(B, 6)``."""
         return self.normalizer.unnormalize_residual(self.forward_normalized(images, ee_pose, base_action))
 
     def compute_loss(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """L1 between normalised predicted and labelled residuals."""
-        pred = self.forward_normalized(batch["images"], batch["ee_pose"], batch["base_action"])  # (B, 6)
+        """L1 between normalised predicted and labelled residuals (+ the weighted auxiliary offset L1)."""
+        cls = self._encode(batch["images"], batch["ee_pose"], batch["base_action"])  # (B, D)
+        pred = self.head(cls)  # (B, 6)
         target = self.normalizer.normalize_residual(batch["residual"])  # (B, 6)
         l1 = (pred - target).abs().mean()
-        return {"loss": l1, "residual_l1": l1}
+        if self.aux_head is None:
+            return {"loss": l1, "residual_l1": l1}
+        if "aux_offset" not in batch:
+            raise KeyError("aux_offset_weight > 0 needs batches with 'aux_offset' (ResidualDataset(aux_offset=True))")
+        aux_target = batch["aux_offset"] / self.normalizer.residual_scale[:2]  # (B, 2), scaled like dp_xy
+        aux_l1 = (self.aux_head(cls) - aux_target).abs().mean()
+        return {"loss": l1 + self.config.aux_offset_weight * aux_l1, "residual_l1": l1, "aux_offset_l1": aux_l1}
 
 
 def clip_residual(residual: np.ndarray, max_dp_m: float, max_dr_rad: float) -> tuple[np.ndarray, bool]:

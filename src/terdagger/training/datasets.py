@@ -18,6 +18,8 @@ Chunk sample at start step ``s`` of an episode of ``T`` steps (``n`` = chunk siz
 Residual sample at step ``s`` (stores from ``terdagger.editing.residual_samples``)::
 
     images (K, H, W, 3) uint8, ee_pose (7,) x_s, base_action (7,) A_hat_{s+1}, residual (6,) dA_{s+1}
+    aux_offset (2,)  p^h_end,xy - A_hat_{s+1},xy [m]   (only with aux_offset=True; p^h_end = the pose of the
+                     episode's last human-region sample, the plug in the socket)
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ CHUNK_KEYS = ("ee_pose", "ee_wrench", "action")
 RESIDUAL_KEYS = ("ee_pose", "base_action", "residual")
 SAMPLINGS = ("episode", "step", "region")
 REGION_KEY = "phase"  # residual stores: the sample's region code (terdagger.editing.REGIONS index)
+HUMAN_REGION = 2  # terdagger.editing.REGIONS.index("human")
 
 
 class EpisodeSource(Protocol):
@@ -197,12 +200,29 @@ class ResidualDataset(_EpisodeDataset):
 
     lowdim_keys = RESIDUAL_KEYS
 
+    def __init__(self, sources: Sequence[EpisodeSource], episodes: Sequence[tuple[int, int]],
+                 cameras: Sequence[str], image_hw: tuple[int, int], aux_offset: bool = False) -> None:
+        super().__init__(sources, episodes, cameras, image_hw)
+        self.end_xy: list[np.ndarray] | None = None  # per episode: p^h_end,xy (aux_offset only)
+        if aux_offset:
+            _require_keys(self.sources, (REGION_KEY,), "the auxiliary offset target")
+            self.end_xy = []
+            for k, (j, i) in enumerate(self.episodes):
+                human = np.flatnonzero(self._codes(j, i) == HUMAN_REGION)
+                if human.size == 0:
+                    raise DatasetError(f"episode {i} of data source {j} has no human-region samples: the auxiliary "
+                                       "offset target needs the demonstration's end pose")
+                self.end_xy.append(self.lowdim[k]["ee_pose"][human[-1], :2].copy())
+
+    def _codes(self, j: int, i: int) -> np.ndarray:
+        """Region codes ``(T,)`` of episode ``i`` of source ``j``."""
+        return np.asarray(self.sources[j].array(REGION_KEY)[self.sources[j].episode_slice(i)]).reshape(-1)
+
     @cached_property
     def _region_items(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every step's ``(episode, step, region code)``, read once (only ``region`` sampling needs them)."""
         _require_keys(self.sources, (REGION_KEY,), "sampling 'region'")
-        codes = [np.asarray(self.sources[j].array(REGION_KEY)[self.sources[j].episode_slice(i)]).reshape(-1)
-                 for j, i in self.episodes]  # per episode: (T,) region code
+        codes = [self._codes(j, i) for j, i in self.episodes]  # per episode: (T,) region code
         return (np.concatenate([np.full(len(c), k) for k, c in enumerate(codes)]),
                 np.concatenate([np.arange(len(c)) for c in codes]), np.concatenate(codes))
 
@@ -231,4 +251,6 @@ class ResidualDataset(_EpisodeDataset):
             "ee_pose": torch.tensor(d["ee_pose"][s], dtype=torch.float32),
             "base_action": torch.tensor(d["base_action"][s], dtype=torch.float32),
             "residual": torch.tensor(d["residual"][s], dtype=torch.float32),
+            **({} if self.end_xy is None else
+               {"aux_offset": torch.tensor(self.end_xy[k] - d["base_action"][s, :2], dtype=torch.float32)}),
         }
