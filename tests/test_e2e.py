@@ -5,6 +5,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from terdagger.data import EpisodeStore
@@ -80,6 +81,19 @@ def _check_human_from(corr, res_store, tmp_path):
     assert approach.meta["human_from"] == "approach"
     n_human = [int((s.get_episode(0)["phase"] == 2).sum()) for s in (res_store, approach)]
     assert n_human[1] > n_human[0], n_human
+    # labels against the human's commands (the hand's waypoints): the human region is action - A_hat
+    cmd = build_residual_store(corr.path, tmp_path / "command.zarr", m["n_points"], tuple(m["regions"]),
+                               human_target="command")
+    assert cmd.meta["human_target"] == "command" and "human_target" not in m
+    ep_c, ep_p = cmd.get_episode(0), res_store.get_episode(0)
+    hu = ep_c["phase"] == 2
+    np.testing.assert_array_equal(ep_c["ee_pose"], ep_p["ee_pose"])
+    raw = corr.get_episode(0)
+    n0 = len(raw["phase"]) - int(hu.sum()) - 1  # the demonstration's first row in the corrections episode
+    np.testing.assert_allclose(ep_c["residual"][hu][:, :3], raw["action"][n0:-1, :3] - raw["base_action"][n0:-1, :3],
+                               atol=1e-9)
+    with pytest.raises(ValueError, match="human_target"):
+        build_residual_store(corr.path, tmp_path / "bad.zarr", human_target="hand")
 
 
 def test_reproduce_tiny_end_to_end(tmp_path):

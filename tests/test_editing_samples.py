@@ -138,6 +138,33 @@ def test_regions_boundaries_and_labels_by_hand():
     np.testing.assert_array_equal(out.region, np.repeat([PRE, TRANSITION, HUMAN, POST], [20, 10, 7, 20]))
 
 
+def test_human_targets_replace_the_measured_poses_in_the_human_and_post_labels():
+    base, base_actions, human, human_actions = scenario()
+    paper = residual_samples(base, base_actions, human, human_actions, n_points=10)
+    # commands equal to the next measured pose (the last repeated) give the paper's labels exactly
+    same = residual_samples(base, base_actions, human, human_actions, n_points=10,
+                            human_targets=next_pose_actions(human))
+    np.testing.assert_allclose(same.residual, paper.residual, atol=1e-15)
+    # commands 3 mm below the measured poses (a hand pushing into contact): the human label carries the push,
+    # the post label aims at the nearest command; states, alignment and pre / transition labels do not change
+    cmd = human + np.array([0, 0, -0.003, 0, 0, 0, 0])
+    out = residual_samples(base, base_actions, human, human_actions, n_points=10, human_targets=cmd)
+    assert (out.k_star, out.start) == (paper.k_star, paper.start)
+    np.testing.assert_array_equal(out.state, paper.state)
+    hu, po = region_rows(out, HUMAN), region_rows(out, POST)
+    np.testing.assert_allclose(out.residual[hu], pose_residual(cmd[:-1], human_actions[:-1]), atol=1e-15)
+    z_act = base_actions[30:50, 2]
+    # the commands lie on the measured grid shifted 3 mm down: the nearest one is 3 mm below A_hat while the
+    # demonstration lasts, then its last command
+    expected_z = np.where(z_act - 0.003 >= cmd[-1, 2] - 1e-12, -0.003, cmd[-1, 2] - z_act)
+    np.testing.assert_allclose(out.residual[po, 2], expected_z, atol=1e-12)
+    np.testing.assert_allclose(out.residual[po, 0], 0.004, atol=1e-12)
+    keep = np.isin(out.region, [PRE, TRANSITION])
+    np.testing.assert_array_equal(out.residual[keep], paper.residual[keep])
+    with pytest.raises(ValueError, match="human_targets"):
+        residual_samples(base, base_actions, human, human_actions, human_targets=cmd[:-1])
+
+
 def test_post_label_with_orientation_uses_the_weighted_distance():
     # two human poses: h0 closer in position, h1 same position +2 cm but matching orientation.
     base = descent(3)

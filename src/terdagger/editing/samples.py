@@ -11,6 +11,12 @@ sample is ``(x_t, Â_{t+1}, ΔA_{t+1})`` from one of four regions:
 
 where ``a ⊖ b`` is :func:`~terdagger.editing.pose_residual`. The pre, transition and post regions
 cover every base step exactly once. ``regions`` selects a subset (the paper's Table 5 ablation).
+
+``human_targets`` (optional, not in the paper): the human's *commanded* poses ``u^h_t`` (the target sent at step
+``t``, like ``Â_{t+1}``) replace the measured ``x^h_{t+1}`` in the human label (``ΔA = u^h_t ⊖ Â^base_{t+1}``) and
+in the post region's nearest-pose search, so that labels compare commands with commands. Under impedance control a
+command leads the measured pose (``K^-1`` times the force it must apply: damping in free motion, friction in
+the socket); a label built from measured poses asks the residual to take that lead away.
 """
 
 from __future__ import annotations
@@ -97,6 +103,7 @@ def residual_samples(
     hard_endpoint: bool = True,
     w_p: float = W_P,
     w_q: float = W_Q,
+    human_targets=None,
 ) -> ResidualSamples:
     """Build the residual-policy samples of one intervention.
 
@@ -110,12 +117,19 @@ def residual_samples(
         regions: which of ``("pre", "transition", "human", "post")`` to produce.
         lambda_s, lambda_e, lambda_q, hard_endpoint: the segment edit (:func:`~terdagger.editing.edit_segment`).
         w_p, w_q: weights of ``D``, used both for ``k*`` and for the post region's nearest human pose.
+        human_targets: ``(n_h, 7)`` commanded poses of the demonstration (row ``t`` sent at step ``t``), or
+            None (the paper: the measured ``x^h``); see the module docstring.
 
     Returns:
         :class:`ResidualSamples`.
     """
     base_poses, base_actions = _paired(base_poses, base_actions, "base_poses", "base_actions")
     human_poses, human_base_actions = _paired(human_poses, human_base_actions, "human_poses", "human_base_actions")
+    if human_targets is None:  # the paper: measured poses, x^h_{t+1} the target of step t
+        human_next, human_set = human_poses[1:], human_poses
+    else:
+        human_targets = _paired(human_poses, human_targets, "human_poses", "human_targets")[1]
+        human_next, human_set = human_targets[:-1], human_targets
     codes = _region_codes(regions)
     n_points, lambda_s, lambda_e, lambda_q, w_p, w_q = validated_weights(n_points, lambda_s, lambda_e, lambda_q, w_p, w_q)
     k, s, seg, _ = _correct(
@@ -131,14 +145,14 @@ def residual_samples(
         t = np.arange(s, k)
         res = _residual(seg[t + 1 - s], base_actions[t])
         parts.append((SOURCE_BASE, t, TRANSITION, base_poses[t], base_actions[t], res))
-    if HUMAN in codes:  # ΔA = x^h_{t+1} ⊖ Â^base_{t+1}
+    if HUMAN in codes:  # ΔA = x^h_{t+1} ⊖ Â^base_{t+1}  (or u^h_t ⊖ Â^base_{t+1})
         t = np.arange(0, n_h - 1)
-        res = _residual(human_poses[t + 1], human_base_actions[t])
+        res = _residual(human_next[t], human_base_actions[t])
         parts.append((SOURCE_HUMAN, t, HUMAN, human_poses[t], human_base_actions[t], res))
     if POST in codes:  # ΔA = Ã_{t+1} ⊖ Â_{t+1}, Ã the human pose nearest to Â_{t+1}
         t = np.arange(k, n_b)
-        d = _distance(base_actions[t][:, None, :], human_poses[None, :, :], w_p, w_q)  # (R, n_h)
-        nearest = human_poses[np.argmin(d, axis=1)]  # (R, 7)
+        d = _distance(base_actions[t][:, None, :], human_set[None, :, :], w_p, w_q)  # (R, n_h)
+        nearest = human_set[np.argmin(d, axis=1)]  # (R, 7)
         res = _residual(nearest, base_actions[t])
         parts.append((SOURCE_BASE, t, POST, base_poses[t], base_actions[t], res))
 

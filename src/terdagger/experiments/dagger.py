@@ -225,6 +225,14 @@ def _check_human_from(human_from: str) -> None:
         raise ValueError(f"human_from must be one of {HUMAN_FROM}, got {human_from!r}")
 
 
+HUMAN_TARGETS = ("pose", "command")
+
+
+def _check_human_target(human_target: str) -> None:
+    if human_target not in HUMAN_TARGETS:
+        raise ValueError(f"human_target must be one of {HUMAN_TARGETS}, got {human_target!r}")
+
+
 def _split(ep: dict, meta: dict, human_from: str = DEFAULT_HUMAN_FROM) -> tuple[dict, dict]:
     """The base rollout and the human demonstration of one correction. ``human_from="insert"`` (the default):
     the demonstration from its first insertion step on, as the paper's interpolation from 8 cm above the
@@ -244,28 +252,35 @@ def _split(ep: dict, meta: dict, human_from: str = DEFAULT_HUMAN_FROM) -> tuple[
 
 def build_residual_store(corrections: str | Path, out: str | Path, n_points: int = 20,
                          regions=("pre", "transition", "human", "post"),
-                         human_from: str = DEFAULT_HUMAN_FROM) -> EpisodeStore:
+                         human_from: str = DEFAULT_HUMAN_FROM, human_target: str = "pose") -> EpisodeStore:
     """Residual training samples (the paper's four regions, or a subset) from a corrections store.
 
     ``human_from``: where the human demonstration X_h starts (``_split``): at its first insertion step (the
     paper's corrective demonstration, the default) or at the approach pose (the settle hold included).
+    ``human_target``: what the human and post labels aim at: ``"pose"``, the measured x^h (the paper; all that
+    kinesthetic teaching records), or ``"command"``, the human's commanded pose (the correction's ``action``:
+    the simulated hand's waypoint, an impedance target of the robot's stiffness; a teleoperation device's
+    command), see :func:`terdagger.editing.residual_samples`. Stores record it in their meta (absent: pose).
 
     In a later round the rollout ran base + the previous residual; its pre-deviation steps were right as
     executed, so their label is the executed residual ``A_exec ⊖ Â`` (in round 1 that is the paper's 0).
     The other regions are labelled against the base action, as in round 1.
     """
     _check_human_from(human_from)  # before anything is written
+    _check_human_target(human_target)
     src = EpisodeStore.open(corrections)
     executed_residual = bool(src.meta.get("residual"))
     meta = {"task": src.meta["task"], "fps": 50, "kind": "residual", "n_points": int(n_points),
             "regions": list(regions), "corrections": str(corrections), "human_from": human_from}
+    if human_target != "pose":  # (stores from before the option hold measured-pose labels and no key)
+        meta["human_target"] = human_target
     extra = {"base_action": pose_key("base action A_hat_{t+1}"), "residual": float_key(6, "float64", "dA_{t+1}")}
     out_store = EpisodeStore.create(out, meta=meta, image_hw=src.image_hw, extra_keys=extra, exist_ok=True)
     for i in range(len(out_store), len(src)):
         ep = src.get_episode(i)
         b, h = _split(ep, src.episode_meta(i), human_from)
         smp = residual_samples(b["ee_pose"], b["base_action"], h["ee_pose"], h["base_action"], n_points=n_points,
-                               regions=tuple(regions))
+                               regions=tuple(regions), human_targets=h["action"] if human_target == "command" else None)
         rows = {k: np.empty((len(smp),) + ep[k].shape[1:], ep[k].dtype) for k in OBS_KEYS}
         for j, (sr, t) in enumerate(zip(smp.source, smp.t)):
             part = b if sr == 0 else h
