@@ -7,6 +7,8 @@ The episodes are split as training split them (``--val-frac``, ``--seed``: the t
 R^2 = 1 - mean(err^2) / var(target) per axis (x, y, z of dp); near 0 means the residual predicts about a
 constant there. ``hold`` compares label and prediction with ``x_t - A_hat_{t+1}`` (the residual that would
 command the current pose, computable from the inputs alone): correlation and least-squares slope per axis.
+A residual trained with ``aux_offset_weight > 0`` also gets ``aux_r2_y``: R^2 in y of its auxiliary head
+(the demonstration end's lateral offset from A_hat) against its target and against the residual label.
 One JSON object on stdout.
 """
 import argparse
@@ -22,7 +24,9 @@ from terdagger.training.datasets import REGION_KEY, ResidualDataset, all_episode
 
 
 def predict(model, ds, stride: int, batch: int = 32):
-    pred, target, items = [], [], []
+    """Residual predictions and labels ``(n, 6)`` of every ``stride``-th step, the items, and for a model with
+    an auxiliary head its predictions and targets ``(n, 2)`` [m] (else None, None)."""
+    pred, target, items, aux, aux_target = [], [], [], [], []
     for k in range(len(ds)):
         items += [(k, s) for s in range(0, int(ds.lengths[k]), stride)]
     for i in range(0, len(items), batch):
@@ -30,8 +34,20 @@ def predict(model, ds, stride: int, batch: int = 32):
         b = {key: torch.stack([r[key] for r in rows]) for key in rows[0]}
         with torch.no_grad():
             pred.append(model.predict(b["images"], b["ee_pose"], b["base_action"]).numpy())
+            if "aux_offset" in b:
+                cls = model._encode(b["images"], b["ee_pose"], b["base_action"])
+                aux.append((model.aux_head(cls) * model.normalizer.residual_scale[:2]).numpy())
+                aux_target.append(b["aux_offset"].numpy())
         target.append(b["residual"].numpy())
-    return np.concatenate(pred), np.concatenate(target), items
+    if aux:
+        return np.concatenate(pred), np.concatenate(target), items, np.concatenate(aux), np.concatenate(aux_target)
+    return np.concatenate(pred), np.concatenate(target), items, None, None
+
+
+def _r2(pred: np.ndarray, target: np.ndarray) -> float | None:
+    """R^2 of ``pred`` on ``target`` [m], None where the target is constant (spread under 0.01 mm)."""
+    var = float(np.var(target))
+    return None if var < 1e-10 else round(float(1.0 - np.mean((pred - target) ** 2) / var), 2)
 
 
 def _fit(x: np.ndarray, y: np.ndarray) -> dict | None:
@@ -60,8 +76,9 @@ def main() -> None:
     region = np.asarray(src[0].array(REGION_KEY)[:]).reshape(-1)
     out = {"store": args.store, "checkpoint": args.checkpoint, "stride": args.stride}
     for name, eps in (("val", val_eps), ("train", train_eps[:len(val_eps)])):
-        ds = ResidualDataset(src, eps, model.config.cameras, model.config.image_hw)
-        pred, target, items = predict(model, ds, args.stride)
+        ds = ResidualDataset(src, eps, model.config.cameras, model.config.image_hw,
+                             aux_offset=getattr(model, "aux_head", None) is not None)
+        pred, target, items, aux, aux_target = predict(model, ds, args.stride)
         codes = np.array([region[ds.offsets[k] + s] for k, s in items])
         hold_mm = 1e3 * np.array([ds.lowdim[k]["ee_pose"][s, :3] - ds.lowdim[k]["base_action"][s, :3]
                                   for k, s in items])  # x_t - A_hat_{t+1}
@@ -78,6 +95,10 @@ def main() -> None:
                                       "hold_std_mm": np.round(hold_mm[m].std(0), 2).tolist(),
                                       "label_vs_hold": _fit(hold_mm[m], t_mm),
                                       "pred_vs_hold": _fit(hold_mm[m], 1e3 * pred[m, :3].astype(np.float64))}
+            if aux is not None:
+                out[f"{name}/{rname}"]["aux_r2_y"] = {"vs_aux_target": _r2(aux[m, 1], aux_target[m, 1]),
+                                                      "vs_label": _r2(aux[m, 1], target[m, 1]),
+                                                      "residual_vs_label": _r2(pred[m, 1], target[m, 1])}
     print(json.dumps(out, indent=1))
 
 

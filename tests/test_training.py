@@ -138,7 +138,13 @@ def test_aux_offset_target_is_the_demonstration_end_minus_the_base_action(data, 
         ResidualDataset([no_human], all_episodes([no_human]), ("front", "wrist"), HW, aux_offset=True)
     # the auxiliary loss is added with its weight, trains the aux head, and the executed residual ignores it
     cfg = tiny_train_config("residual", [str(tmp_path / "aux.zarr")], tmp_path / "run", epochs=2, val_frac=0.0)
-    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, aux_offset_weight=0.5))
+    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, aux_offset_weight=0.5, head_hidden=8))
+    from terdagger.policies.checkpoint import build_model
+    fresh = build_model(cfg.policy)  # the MLP head's last layer starts at zero: an untrained residual is 0
+    assert isinstance(fresh.head, torch.nn.Sequential)
+    item = ds[(0, 0)]
+    with torch.no_grad():
+        assert not fresh.predict(item["images"][None], item["ee_pose"][None], item["base_action"][None]).any()
     pol = load_policy(train(cfg))
     model = pol.model
     assert model.aux_head is not None and model.aux_head.weight.abs().sum() > 0
@@ -151,6 +157,8 @@ def test_aux_offset_target_is_the_demonstration_end_minus_the_base_action(data, 
         model.compute_loss({k: v for k, v in batch.items() if k != "aux_offset"})
     with pytest.raises(PolicyConfigError, match="aux_offset_weight"):
         dataclasses.replace(cfg.policy, aux_offset_weight=-1.0)
+    with pytest.raises(PolicyConfigError, match="head_hidden"):
+        dataclasses.replace(cfg.policy, head_hidden=-2)
 
 
 def test_datasets_name_missing_keys(data):

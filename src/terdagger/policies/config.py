@@ -170,12 +170,18 @@ class ResidualConfig:
     # the lateral offset p^h_end,xy - A_hat_xy of the correction's end pose (the plug in the socket) from the
     # same encoder output; it only shapes the features, the executed residual is the main head's.
     aux_offset_weight: float = 0.0
+    # Not in the paper (0 = a linear output layer): hidden width of a two-layer MLP output head (GELU). The
+    # residual of the post region is the socket offset only below the approach height and 0 above it (pre):
+    # a product that a linear read-out of the encoder output has to find inside the encoder.
+    head_hidden: int = 0
 
     def __post_init__(self) -> None:
         _check_common_vision(self)
         _check_positive_int("n_layers", self.n_layers)
         _check(isinstance(self.aux_offset_weight, (int, float)) and self.aux_offset_weight >= 0,
                f"aux_offset_weight must be >= 0, got {self.aux_offset_weight!r}")
+        _check(isinstance(self.head_hidden, int) and self.head_hidden >= 0,
+               f"head_hidden must be an int >= 0 (0: a linear head), got {self.head_hidden!r}")
         _check(isinstance(self.max_dp_m, (int, float)) and self.max_dp_m > 0,
                f"max_dp_m must be > 0 [m], got {self.max_dp_m!r}")
         _check(isinstance(self.max_dr_rad, (int, float)) and self.max_dr_rad > 0,

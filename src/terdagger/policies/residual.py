@@ -3,6 +3,7 @@
     tokens = [CLS, Linear(x_t), Linear(A_hat_{t+1}), image tokens (one shared backbone)]   # (B, 3+Si, D)
     out    = encoder(tokens + pos)  (2 layers, D = 256, 8 heads)                            # (B, 3+Si, D)
     dA     = Linear(out[:, 0]) * residual_scale  = [dp (3) m, dr (3) rad]                   # (B, 6)
+             (``head_hidden > 0``: Linear -> GELU -> Linear instead of the one Linear; not in the paper)
 
 The output layer is zero-initialised, so an untrained residual returns exactly ``dA = 0``.
 With ``aux_offset_weight > 0`` (not in the paper) a second head on the same ``out[:, 0]`` predicts the
@@ -37,9 +38,10 @@ class ResidualModel(nn.Module):
         self.action_proj = nn.Linear(7, d)
         self.state_pos = nn.Parameter(torch.randn(3, d) * 0.02)  # (3, D)
         self.encoder = _encoder(d, c.n_heads, c.dim_feedforward, c.dropout, c.n_layers)
-        self.head = nn.Linear(d, 6)
-        nn.init.zeros_(self.head.weight)
-        nn.init.zeros_(self.head.bias)
+        out = nn.Linear(d if c.head_hidden == 0 else c.head_hidden, 6)
+        nn.init.zeros_(out.weight)
+        nn.init.zeros_(out.bias)
+        self.head = out if c.head_hidden == 0 else nn.Sequential(nn.Linear(d, c.head_hidden), nn.GELU(), out)
         self.aux_head = nn.Linear(d, 2) if c.aux_offset_weight > 0 else None
 
     def _encode(self, images: torch.Tensor, ee_pose: torch.Tensor, base_action: torch.Tensor) -> torch.Tensor:
