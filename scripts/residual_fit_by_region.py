@@ -33,11 +33,11 @@ def predict(model, ds, stride: int, batch: int = 32):
         rows = [ds[it] for it in items[i:i + batch]]
         b = {key: torch.stack([r[key] for r in rows]) for key in rows[0]}
         with torch.no_grad():
-            pred.append(model.predict(b["images"], b["ee_pose"], b["base_action"]).numpy())
-            if "aux_offset" in b:
-                cls = model._encode(b["images"], b["ee_pose"], b["base_action"])
-                aux.append((model.aux_head(cls) * model.normalizer.residual_scale[:2]).numpy())
-                aux_target.append(b["aux_offset"].numpy())
+            res, off = model.predict_with_aux_offset(b["images"], b["ee_pose"], b["base_action"])
+        pred.append(res.numpy())
+        if off is not None:
+            aux.append(off.numpy())
+            aux_target.append(b["aux_offset"].numpy())
         target.append(b["residual"].numpy())
     if aux:
         return np.concatenate(pred), np.concatenate(target), items, np.concatenate(aux), np.concatenate(aux_target)

@@ -47,8 +47,9 @@ def audit(path: str, n_points: int = 20, human_from: str = DEFAULT_HUMAN_FROM, h
         aligned = env.target_tcp_pose(0.0)  # TCP pose with the plug tip at the socket top, aligned
         ep = src.get_episode(i)
         b, h = _split(ep, src.episode_meta(i), human_from)
+        targets = h["action"] if human_target == "command" else None  # the commanded poses, or the paper's x^h
         smp = residual_samples(b["ee_pose"], b["base_action"], h["ee_pose"], h["base_action"], n_points=n_points,
-                               human_targets=h["action"] if human_target == "command" else None)
+                               human_targets=targets)
         for code, name in enumerate(REGIONS):
             m = np.asarray(smp.region) == code
             if not m.any():
@@ -59,7 +60,7 @@ def audit(path: str, n_points: int = 20, human_from: str = DEFAULT_HUMAN_FROM, h
             per[name]["height_mm"].append(1e3 * (np.asarray(smp.state)[m, 2] - aligned[2]))
             per[name]["lead"].append(np.asarray(smp.state)[m, :3] - a[:, :3])  # x_t - A_hat
             if name == "post":
-                hs = h["action"] if human_target == "command" else h["ee_pose"]
+                hs = h["ee_pose"] if targets is None else targets  # the set residual_samples searched
                 d = _distance(a[:, None, :], hs[None, :, :], W_P, W_Q)
                 near = h["ee_pose"][np.argmin(d, axis=1)]  # (heights of the measured pose either way)
                 per[name]["nearest_height_mm"].append(1e3 * (near[:, 2] - aligned[2]))

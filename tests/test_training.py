@@ -153,6 +153,16 @@ def test_aux_offset_target_is_the_demonstration_end_minus_the_base_action(data, 
     with torch.no_grad():
         out = model.compute_loss(batch)
     torch.testing.assert_close(out["loss"], out["residual_l1"] + 0.5 * out["aux_offset_l1"])
+    with torch.no_grad():  # the metre-scaled aux prediction is the one the loss compared with the target
+        res, off = model.predict_with_aux_offset(batch["images"], batch["ee_pose"], batch["base_action"])
+        torch.testing.assert_close(res, model.predict(batch["images"], batch["ee_pose"], batch["base_action"]))
+        scale = model.normalizer.residual_scale[:2]
+        torch.testing.assert_close(((off - batch["aux_offset"]) / scale).abs().mean(), out["aux_offset_l1"])
+        assert fresh.predict_with_aux_offset(item["images"][None], item["ee_pose"][None],
+                                             item["base_action"][None])[1] is not None
+        plain = build_model(dataclasses.replace(cfg.policy, aux_offset_weight=0.0))
+        assert plain.predict_with_aux_offset(item["images"][None], item["ee_pose"][None],
+                                             item["base_action"][None])[1] is None
     with pytest.raises(KeyError, match="aux_offset"):
         model.compute_loss({k: v for k, v in batch.items() if k != "aux_offset"})
     with pytest.raises(PolicyConfigError, match="aux_offset_weight"):

@@ -64,6 +64,16 @@ class ResidualModel(nn.Module):
         """Unbounded residual ``[dp m, dr rad]`` ``(B, 6)``."""
         return self.normalizer.unnormalize_residual(self.forward_normalized(images, ee_pose, base_action))
 
+    def predict_with_aux_offset(self, images: torch.Tensor, ee_pose: torch.Tensor,
+                                base_action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """:meth:`predict` ``(B, 6)`` and, from the same encoding, the auxiliary head's lateral offset
+        ``p^h_end,xy - A_hat_xy`` ``(B, 2)`` [m] (None without an auxiliary head)."""
+        cls = self._encode(images, ee_pose, base_action)  # (B, D)
+        residual = self.normalizer.unnormalize_residual(self.head(cls))
+        if self.aux_head is None:
+            return residual, None
+        return residual, self.aux_head(cls) * self.normalizer.residual_scale[:2]
+
     def compute_loss(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """L1 between normalised predicted and labelled residuals (+ the weighted auxiliary offset L1)."""
         cls = self._encode(batch["images"], batch["ee_pose"], batch["base_action"])  # (B, D)
