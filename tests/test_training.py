@@ -330,3 +330,43 @@ def test_resume_after_a_kill_past_the_checkpoint_keeps_each_epoch_once(data, tmp
     train(tiny_train_config("act", [data["chunk"]], out, epochs=4, resume=True))
     rows = list(csv.DictReader((out / "metrics.csv").open()))
     assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4]
+
+
+def test_base_action_noise_moves_the_base_action_and_not_the_commanded_pose(data, tmp_path):
+    from terdagger.editing import REGIONS
+    from terdagger.policies.residual import PRE_REGION, perturb_base_action
+
+    assert REGIONS[PRE_REGION] == "pre"
+    phases = [[0] * 4 + [1] + [2] * 6 + [3] * 3]
+    store = _region_store(tmp_path / "noise.zarr", phases)
+    ds = ResidualDataset([store], all_episodes([store]), ("front", "wrist"), HW, aux_offset=True, region=True)
+    assert [int(ds[(0, s)]["region"]) for s in range(len(phases[0]))] == phases[0]
+    keys = ("images", "ee_pose", "base_action", "residual", "aux_offset", "region")
+    batch = {k: torch.stack([ds[(0, s)][k] for s in range(len(phases[0]))]) for k in keys}
+    big = {k: v.repeat(2000, *([1] * (v.dim() - 1))) for k, v in batch.items() if k != "images"}
+    out = perturb_base_action(big, 0.003, generator=torch.Generator().manual_seed(0))
+    delta = out["base_action"][:, :3] - big["base_action"][:, :3]  # (B, 3)
+    pre = big["region"] == 0
+    assert not delta[pre].any() and not (out["residual"][pre] - big["residual"][pre]).any()
+    torch.testing.assert_close(out["base_action"][:, :3] + out["residual"][:, :3],
+                               big["base_action"][:, :3] + big["residual"][:, :3])  # the commanded position
+    torch.testing.assert_close(out["base_action"][:, 3:], big["base_action"][:, 3:], rtol=0, atol=0)
+    torch.testing.assert_close(out["residual"][:, 3:], big["residual"][:, 3:], rtol=0, atol=0)
+    torch.testing.assert_close(out["aux_offset"] + delta[:, :2], big["aux_offset"])
+    assert abs(float(delta[~pre].std()) - 0.003) < 1e-4 and abs(float(delta[~pre].mean())) < 1e-4
+    assert torch.equal(big["base_action"], batch["base_action"].repeat(2000, 1))  # the input batch is untouched
+    with pytest.raises(KeyError, match="region"):
+        perturb_base_action({k: v for k, v in big.items() if k != "region"}, 0.003)
+    # training perturbs; validation (eval mode) sees the labels as they are
+    cfg = tiny_train_config("residual", [str(tmp_path / "noise.zarr")], tmp_path / "run", epochs=1, val_frac=0.0)
+    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, base_action_noise_m=0.003))
+    model = load_policy(train(cfg)).model
+    model.eval()
+    with torch.no_grad():
+        a, b = model.compute_loss(batch)["loss"], model.compute_loss(batch)["loss"]
+        model.train()
+        torch.manual_seed(1)
+        c = model.compute_loss(batch)["loss"]
+    assert a == b and c != a
+    with pytest.raises(PolicyConfigError, match="base_action_noise_m"):
+        dataclasses.replace(cfg.policy, base_action_noise_m=-0.001)

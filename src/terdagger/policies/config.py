@@ -174,10 +174,19 @@ class ResidualConfig:
     # residual of the post region is the socket offset only below the approach height and 0 above it (pre):
     # a product that a linear read-out of the encoder output has to find inside the encoder.
     head_hidden: int = 0
+    # Not in the paper (0 = off): std [m] of a training-time perturbation of the base action's position in
+    # every non-pre sample, A_hat' = A_hat + delta and dA' = dA - delta (the commanded pose A_hat' + dA' is
+    # unchanged, so no image has to be re-rendered). Without it the human region (about half the samples) is
+    # fitted by the proprioceptive shortcut dA = x_t - A_hat ("hold where you are": there x_t is aligned) and
+    # the post region by the image offset with x_t ~ A_hat; no sample has both, so a rollout that the residual
+    # has moved part of the way is held where it is. With it the samples show that the two add.
+    base_action_noise_m: float = 0.0
 
     def __post_init__(self) -> None:
         _check_common_vision(self)
         _check_positive_int("n_layers", self.n_layers)
+        _check(isinstance(self.base_action_noise_m, (int, float)) and 0 <= self.base_action_noise_m < 0.05,
+               f"base_action_noise_m must be in [0, 0.05) m, got {self.base_action_noise_m!r}")
         _check(isinstance(self.aux_offset_weight, (int, float)) and self.aux_offset_weight >= 0,
                f"aux_offset_weight must be >= 0, got {self.aux_offset_weight!r}")
         _check(isinstance(self.head_hidden, int) and self.head_hidden >= 0,

@@ -9,6 +9,9 @@ The output layer is zero-initialised, so an untrained residual returns exactly `
 With ``aux_offset_weight > 0`` (not in the paper) a second head on the same ``out[:, 0]`` predicts the
 lateral offset ``p^h_end,xy - A_hat_xy`` of the correction's end pose, scaled like ``dp_xy``; its L1 loss,
 times the weight, is added to the residual's. The executed residual never reads it.
+With ``base_action_noise_m > 0`` (not in the paper) training perturbs the base action of every non-pre
+sample, ``A_hat' = A_hat + delta``, ``dA' = dA - delta`` with ``delta ~ N(0, sigma^2 I_3)`` [m]
+(:func:`perturb_base_action`): the same commanded pose, reached from another base action.
 Composition (world frame): ``p = p_base + dp``, ``q = exp(dr) * q_base`` (:func:`compose_residual`).
 """
 
@@ -76,6 +79,8 @@ class ResidualModel(nn.Module):
 
     def compute_loss(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """L1 between normalised predicted and labelled residuals (+ the weighted auxiliary offset L1)."""
+        if self.training and self.config.base_action_noise_m > 0:
+            batch = perturb_base_action(batch, self.config.base_action_noise_m)
         cls = self._encode(batch["images"], batch["ee_pose"], batch["base_action"])  # (B, D)
         pred = self.head(cls)  # (B, 6)
         target = self.normalizer.normalize_residual(batch["residual"])  # (B, 6)
@@ -87,6 +92,30 @@ class ResidualModel(nn.Module):
         aux_target = batch["aux_offset"] / self.normalizer.residual_scale[:2]  # (B, 2), scaled like dp_xy
         aux_l1 = (self.aux_head(cls) - aux_target).abs().mean()
         return {"loss": l1 + self.config.aux_offset_weight * aux_l1, "residual_l1": l1, "aux_offset_l1": aux_l1}
+
+
+PRE_REGION = 0  # terdagger.editing.REGIONS.index("pre")
+
+
+def perturb_base_action(batch: dict[str, torch.Tensor], sigma_m: float,
+                        generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    """A copy of a residual batch with ``A_hat'_p = A_hat_p + delta``, ``dA'_p = dA_p - delta`` in its non-pre rows.
+
+    ``delta ~ N(0, sigma_m^2 I_3)`` [m] per row, 0 in pre rows (``batch["region"] == 0``: there the base action
+    is the nominal one and the label says to keep it). The commanded position ``A_hat_p + dA_p`` is unchanged,
+    and so is an auxiliary target ``p^h_end,xy - A_hat_xy`` if the batch has one (it becomes the perturbed one).
+    """
+    if "region" not in batch:
+        raise KeyError("base_action_noise_m > 0 needs batches with 'region' (ResidualDataset(region=True))")
+    base, res = batch["base_action"], batch["residual"]
+    delta = torch.randn(base.shape[0], 3, generator=generator, dtype=base.dtype, device=base.device) * sigma_m
+    delta = delta * (batch["region"] != PRE_REGION).to(base.dtype)[:, None]  # (B, 3)
+    out = dict(batch)
+    out["base_action"] = torch.cat([base[:, :3] + delta, base[:, 3:]], dim=1)
+    out["residual"] = torch.cat([res[:, :3] - delta, res[:, 3:]], dim=1)
+    if "aux_offset" in batch:
+        out["aux_offset"] = batch["aux_offset"] - delta[:, :2]
+    return out
 
 
 def clip_residual(residual: np.ndarray, max_dp_m: float, max_dr_rad: float) -> tuple[np.ndarray, bool]:

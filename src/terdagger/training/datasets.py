@@ -20,6 +20,7 @@ Residual sample at step ``s`` (stores from ``terdagger.editing.residual_samples`
     images (K, H, W, 3) uint8, ee_pose (7,) x_s, base_action (7,) A_hat_{s+1}, residual (6,) dA_{s+1}
     aux_offset (2,)  p^h_end,xy - A_hat_{s+1},xy [m]   (only with aux_offset=True; p^h_end = the pose of the
                      episode's last human-region sample, the plug in the socket)
+    region (,) int64 the sample's region code (only with region=True; terdagger.editing.REGIONS index)
 """
 
 from __future__ import annotations
@@ -201,8 +202,13 @@ class ResidualDataset(_EpisodeDataset):
     lowdim_keys = RESIDUAL_KEYS
 
     def __init__(self, sources: Sequence[EpisodeSource], episodes: Sequence[tuple[int, int]],
-                 cameras: Sequence[str], image_hw: tuple[int, int], aux_offset: bool = False) -> None:
+                 cameras: Sequence[str], image_hw: tuple[int, int], aux_offset: bool = False,
+                 region: bool = False) -> None:
         super().__init__(sources, episodes, cameras, image_hw)
+        self.codes: list[np.ndarray] | None = None  # per episode: (T,) region codes (region only)
+        if region:
+            _require_keys(self.sources, (REGION_KEY,), "per-sample region codes")
+            self.codes = [self._codes(j, i) for j, i in self.episodes]
         self.end_xy: list[np.ndarray] | None = None  # per episode: p^h_end,xy (aux_offset only)
         if aux_offset:
             _require_keys(self.sources, (REGION_KEY,), "the auxiliary offset target")
@@ -253,4 +259,5 @@ class ResidualDataset(_EpisodeDataset):
             "residual": torch.tensor(d["residual"][s], dtype=torch.float32),
             **({} if self.end_xy is None else
                {"aux_offset": torch.tensor(self.end_xy[k] - d["base_action"][s, :2], dtype=torch.float32)}),
+            **({} if self.codes is None else {"region": torch.tensor(int(self.codes[k][s]), dtype=torch.int64)}),
         }

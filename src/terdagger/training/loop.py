@@ -67,7 +67,8 @@ def build_datasets(config: TrainConfig, sources: list[EpisodeSource]):
     train_eps, val_eps = split_episodes(all_episodes(sources), config.val_frac, config.seed)
     if isinstance(pcfg, ResidualConfig):
         def make(eps):
-            return ResidualDataset(sources, eps, pcfg.cameras, pcfg.image_hw, aux_offset=pcfg.aux_offset_weight > 0)
+            return ResidualDataset(sources, eps, pcfg.cameras, pcfg.image_hw, aux_offset=pcfg.aux_offset_weight > 0,
+                                   region=pcfg.base_action_noise_m > 0)
     else:
         def make(eps):
             return ChunkDataset(sources, eps, pcfg.cameras, pcfg.image_hw, pcfg.chunk_size)

@@ -1,0 +1,67 @@
+"""What the residual does in closed loop: its lateral output against the two parts of the ideal correction.
+
+    python scripts/residual_rollout_trace.py TASK BASE.pt RESIDUAL.pt SEED [SEED ...] > trace.json
+
+Runs base + residual from each seed (as ``terdagger eval`` does) and, at every step where the TCP is below
+``--below-mm`` above its aligned pose at the socket top (privileged, ``env.target_tcp_pose``), splits the
+correction a perfect residual would make, ``p_aligned - A_hat``, into
+
+    hold = x_t - A_hat_{t+1}           what the proprioceptive inputs alone give ("stay where you are")
+    e    = p_aligned - x_t              the plug's remaining lateral error, which only the images show
+
+and fits the residual's y output as ``dA_y ~ a * hold_y + b * e_y`` (least squares over the steps). The ideal
+residual has a = b = 1; a residual that holds the pose it has reached has b ~ 0, and then a rollout the residual
+has moved part of the way stays misaligned. Also per seed: termination, the final |e_y| [mm], and the median
+|e_y| and |dA_y - (hold_y + e_y)| over the steps below the height.
+One JSON object on stdout.
+"""
+import argparse
+import json
+
+import numpy as np
+import torch
+
+from terdagger.experiments.evaluate import make_env_for, make_runner
+from terdagger.runtime import run_policy
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("task")
+    ap.add_argument("policy")
+    ap.add_argument("residual")
+    ap.add_argument("seeds", type=int, nargs="+")
+    ap.add_argument("--below-mm", type=float, default=60.0, help="steps with the TCP under this height [mm]")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    runner = make_runner(args.policy, args.residual)
+    env = make_env_for(args.task, runner)
+    rows, hold_all, e_all, res_all = [], [], [], []
+    for seed in args.seeds:
+        r = run_policy(env, runner, seed)
+        aligned = env.target_tcp_pose(0.0)  # (7,), fixed for the episode
+        x, a_hat, res = (r.arrays[k][:, :3] for k in ("ee_pose", "base_action", "residual"))
+        below = (x[:, 2] - aligned[2]) < 1e-3 * args.below_mm
+        hold, e = x - a_hat, aligned[None, :3] - x  # (T, 3)
+        if below.any():
+            hold_all.append(hold[below, 1])
+            e_all.append(e[below, 1])
+            res_all.append(res[below, 1])
+        rows.append({"seed": seed, "termination": r.termination, "steps_below": int(below.sum()),
+                     "final_abs_e_y_mm": round(1e3 * abs(float(e[-1, 1])), 2),
+                     "median_abs_e_y_mm": round(1e3 * float(np.median(np.abs(e[below, 1]))), 2) if below.any() else None,
+                     "median_abs_miss_y_mm": round(1e3 * float(np.median(np.abs(res[below, 1] - hold[below, 1]
+                                                                              - e[below, 1]))), 2)
+                     if below.any() else None})
+        print(json.dumps(rows[-1]), file=__import__("sys").stderr, flush=True)
+    h, e, d = (np.concatenate(v) for v in (hold_all, e_all, res_all))
+    coef, *_ = np.linalg.lstsq(np.stack([h, e], axis=1), d, rcond=None)
+    out = {"task": args.task, "policy": args.policy, "residual": args.residual, "below_mm": args.below_mm,
+           "steps": int(len(d)), "fit_dA_y": {"a_hold": round(float(coef[0]), 3), "b_image_error": round(float(coef[1]), 3)},
+           "std_mm": {"hold_y": round(1e3 * float(h.std()), 2), "e_y": round(1e3 * float(e.std()), 2)},
+           "trials": rows}
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
