@@ -12,7 +12,9 @@ correction a perfect residual would make, ``p_aligned - A_hat``, into
 and fits the residual's y output as ``dA_y ~ a * hold_y + b * e_y`` (least squares over the steps). The ideal
 residual has a = b = 1; a residual that holds the pose it has reached has b ~ 0, and then a rollout the residual
 has moved part of the way stays misaligned. Also per seed: termination, the final |e_y| [mm], and the median
-|e_y| and |dA_y - (hold_y + e_y)| over the steps below the height.
+|e_y| and |dA_y - (hold_y + e_y)| over the steps below the height, the final height of the TCP above its aligned
+pose [mm] (negative: inserted), and the mean z of dA and of hold over the last 50 steps [mm] (a residual that
+cancels the base's downward push has dA_z ~ hold_z > 0).
 One JSON object on stdout.
 """
 import argparse
@@ -49,6 +51,9 @@ def main() -> None:
             res_all.append(res[below, 1])
         rows.append({"seed": seed, "termination": r.termination, "steps_below": int(below.sum()),
                      "final_abs_e_y_mm": round(1e3 * abs(float(e[-1, 1])), 2),
+                     "final_height_mm": round(1e3 * float(x[-1, 2] - aligned[2]), 2),  # TCP above its aligned pose
+                     "last50_dA_z_mm": round(1e3 * float(res[-50:, 2].mean()), 2),
+                     "last50_hold_z_mm": round(1e3 * float(hold[-50:, 2].mean()), 2),
                      "median_abs_e_y_mm": round(1e3 * float(np.median(np.abs(e[below, 1]))), 2) if below.any() else None,
                      "median_abs_miss_y_mm": round(1e3 * float(np.median(np.abs(res[below, 1] - hold[below, 1]
                                                                               - e[below, 1]))), 2)

@@ -225,6 +225,43 @@ def test_residual_is_bounded_and_clipping_is_logged(stores, caplog):
     assert pol.clip_count == 1 and "clipped" in caplog.text
 
 
+def test_residual_ensemble_bounds_the_mean_of_its_members(stores, tmp_path):
+    from terdagger.policies import ResidualEnsemble, load_residual
+
+    members = []
+    for bias in ([0.004, -0.002, 0.0, 0.0, 0.0, 0.01], [0.0, 0.006, 0.002, 0.0, 0.01, 0.0]):
+        pol, _ = fitted_policy("residual", stores)
+        with torch.no_grad():  # the head's weight is 0 untrained: the normalised output is the bias
+            pol.model.head.bias.copy_(torch.as_tensor(bias) / pol.normalizer.residual_scale)
+        members.append(pol)
+    obs, base_action = observation()
+    raws = [m.raw_residual(obs, base_action) for m in members]
+    ens = ResidualEnsemble(members)
+    np.testing.assert_allclose(ens.predict_residual(obs, base_action), np.mean(raws, axis=0), rtol=1e-5)
+    assert ens.type == "residual" and ens.clip_count == 0
+    with torch.no_grad():  # a mean past the bound is clipped once, on the ensemble
+        members[1].model.head.bias.copy_(torch.tensor([1e3, 0, 0, 0, 0, 0]))
+    r = ens.predict_residual(obs, base_action)
+    assert np.linalg.norm(r[:3]) == pytest.approx(ens.config.max_dp_m) and ens.clip_count == 1
+    assert members[0].clip_count == members[1].clip_count == 0
+    paths = [tmp_path / "a.pt", tmp_path / "b.pt"]
+    for m, path in zip(members, paths):
+        save_checkpoint(path, m.model)
+    assert isinstance(load_residual(paths), ResidualEnsemble) and not isinstance(load_residual(paths[0]),
+                                                                                  ResidualEnsemble)
+    with pytest.raises(ValueError, match="at least 2"):
+        ResidualEnsemble(members[:1])
+    base, _ = fitted_policy("base", stores)
+    with pytest.raises(TypeError, match="not a residual"):
+        ResidualEnsemble([members[0], base])
+    other = build_policy(dataclasses.replace(members[0].config, image_hw=(48, 64)))
+    with pytest.raises(ValueError, match="cameras"):
+        ResidualEnsemble([members[0], other])
+    with pytest.raises(CheckpointMismatchError):
+        save_checkpoint(tmp_path / "base.pt", base.model)
+        load_residual([paths[0], tmp_path / "base.pt"])
+
+
 def test_base_runner_receding_horizon(stores):
     pol, _ = fitted_policy("base", stores)
     n, n_exec = pol.config.chunk_size, 3

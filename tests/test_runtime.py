@@ -118,6 +118,18 @@ def test_evaluate_policy_counts_and_interval(tmp_path):
     assert res.final_depth_mm[1] < 0  # 0.1 s after the start the plug is still above the socket
 
 
+def test_evaluate_policy_with_a_residual_ensemble_records_its_members(tmp_path):
+    _, base_path = tiny_base(tmp_path, "base")
+    cfg = dataclasses.replace(policy_config("cpu", "residual"), image_hw=TINY["image_hw"], backbone="small_cnn",
+                              cnn_channels=TINY["cnn_channels"], d_model=TINY["d_model"], n_heads=TINY["n_heads"],
+                              dim_feedforward=TINY["dim_feedforward"], n_layers=1)
+    paths = [str(save_checkpoint(tmp_path / f"res{i}.pt", build_policy(cfg).model)) for i in range(2)]
+    ens = evaluate_policy("usb", base_path, paths, episodes=1, max_steps=3)
+    one = evaluate_policy("usb", base_path, paths[0], episodes=1, max_steps=3)
+    assert ens.residual == paths and one.residual == paths[0]
+    assert ens.steps == one.steps == [3] and ens.final_offset_mm == one.final_offset_mm  # untrained: both 0
+
+
 @pytest.mark.parametrize("k", [0, 1, 13, 45, 50])
 def test_wilson_interval_matches_scipy(k):
     from scipy.stats import binomtest

@@ -190,7 +190,8 @@ def build_parser(full_train: bool = True) -> argparse.ArgumentParser:
                        description="Roll out a trained policy (optionally with a residual) on N seeds and report "
                                    "the success rate with a 95 % Wilson interval.")
     _rollout_args(e, "base / act / filic checkpoint")
-    e.add_argument("--residual", type=Path, default=None, help="residual checkpoint (optional)")
+    e.add_argument("--residual", type=Path, nargs="+", default=None,
+                   help="residual checkpoint (optional); several: their mean output (an ensemble, not in the paper)")
     e.add_argument("--out", type=Path, default=None, help="write the result JSON here")
     e.set_defaults(func=_cmd_eval)
 

@@ -21,7 +21,7 @@ EVAL_SEED0 = 100_000
 class EvalResult:
     task: str
     policy: str
-    residual: str | None
+    residual: str | list[str] | None  # one checkpoint, or the members of an ensemble
     seeds: list[int]
     success: list[bool]
     terminations: list[str]
@@ -52,15 +52,32 @@ class EvalResult:
 _CACHE: dict = {}
 
 
-def make_runner(policy_path: str, residual_path: str | None, n_exec: int | None = None, device: str = "cpu"):
-    """Receding-horizon runner; ``n_exec`` defaults to half the chunk (the paper: 50 of 100)."""
-    from terdagger.policies import BasePolicyRunner, ResidualRunner, load_policy
+def _residual_paths(residual) -> tuple[str, ...]:
+    """``None`` / one path / several paths (an ensemble) -> a tuple of path strings (empty: no residual)."""
+    if not residual:
+        return ()
+    if isinstance(residual, (str, Path)):
+        return (str(residual),)
+    return tuple(str(p) for p in residual)
 
-    key = (policy_path, residual_path, n_exec)
+
+def _residual_label(paths: tuple[str, ...]) -> str | list[str] | None:
+    return None if not paths else paths[0] if len(paths) == 1 else list(paths)
+
+
+def make_runner(policy_path: str, residual_path, n_exec: int | None = None, device: str = "cpu"):
+    """Receding-horizon runner; ``n_exec`` defaults to half the chunk (the paper: 50 of 100).
+
+    ``residual_path``: None, one residual checkpoint, or a sequence of them (their mean, ``ResidualEnsemble``).
+    """
+    from terdagger.policies import BasePolicyRunner, ResidualRunner, load_policy, load_residual
+
+    paths = _residual_paths(residual_path)
+    key = (policy_path, paths, n_exec)
     if key not in _CACHE:
         base = load_policy(policy_path, device)
         n_exec = n_exec or max(1, base.chunk_size // 2)
-        res = load_policy(residual_path, device, expect_type="residual") if residual_path else None
+        res = load_residual(paths, device) if paths else None
         _CACHE[key] = ResidualRunner(BasePolicyRunner(base, n_exec=n_exec), res)
     return _CACHE[key]
 
@@ -93,10 +110,11 @@ def _trial(args) -> tuple[int, bool, str, int, int, float, float, list[float]]:
 def evaluate_policy(task: str, policy: str | Path, residual: str | Path | None = None, episodes: int = 50,
                     seed0: int = EVAL_SEED0, workers: int = 1, threads: int = 1, progress=None,
                     max_steps: int | None = None, backend: str = "process") -> EvalResult:
-    """Roll out ``policy`` (+ ``residual``) on ``episodes`` seeds ``seed0, seed0 + 1, ...``."""
-    jobs = [(task, str(policy), str(residual) if residual else None, seed0 + i, threads, max_steps)
-            for i in range(episodes)]
-    res = EvalResult(task, str(policy), str(residual) if residual else None, [], [], [], [])
+    """Roll out ``policy`` (+ ``residual``: one checkpoint or several, averaged) on ``episodes`` seeds
+    ``seed0, seed0 + 1, ...``."""
+    paths = _residual_paths(residual)
+    jobs = [(task, str(policy), paths, seed0 + i, threads, max_steps) for i in range(episodes)]
+    res = EvalResult(task, str(policy), _residual_label(paths), [], [], [], [])
     for seed, ok, term, steps, clips, depth_mm, lateral_mm, offset_mm in parallel_map(_trial, jobs, workers, backend):
         res.seeds.append(seed)
         res.success.append(ok)

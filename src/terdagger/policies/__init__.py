@@ -48,10 +48,12 @@ from terdagger.policies.runtime import (
     BasePolicyRunner,
     ChunkPrediction,
     PolicyHandle,
+    ResidualEnsemble,
     ResidualRunner,
     ResidualStep,
     build_policy,
     load_policy,
+    load_residual,
     resolve_device,
 )
 
@@ -61,6 +63,6 @@ __all__ = [
     "FilicConfig", "PolicyConfig", "PolicyConfigError", "ResidualConfig", "config_class", "config_from_dict",
     "config_to_dict", "with_overrides", "ChunkCVAE", "CheckpointError", "CheckpointMismatchError",
     "ObservationError", "PolicyOutputError", "Normalizer", "fit_stats", "ResidualModel", "clip_residual",
-    "compose_residual", "BasePolicyRunner", "ChunkPrediction", "PolicyHandle", "ResidualRunner",
-    "ResidualStep", "build_policy", "load_policy", "resolve_device",
+    "compose_residual", "BasePolicyRunner", "ChunkPrediction", "PolicyHandle", "ResidualEnsemble",
+    "ResidualRunner", "ResidualStep", "build_policy", "load_policy", "load_residual", "resolve_device",
 ]

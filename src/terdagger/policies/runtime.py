@@ -16,7 +16,7 @@ correction every step.
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -203,6 +203,10 @@ class PolicyHandle:
 
     def predict_residual(self, obs: Mapping[str, Any], next_base_action: Any) -> np.ndarray:
         """Bounded correction ``[dp (3) m, dr (3) rad]`` for the base target ``next_base_action (7,)``."""
+        return self._bound(self.raw_residual(obs, next_base_action))
+
+    def raw_residual(self, obs: Mapping[str, Any], next_base_action: Any) -> np.ndarray:
+        """The residual model's unbounded output ``(6,)`` (checked finite) for ``next_base_action (7,)``."""
         cfg = self.config
         if not isinstance(cfg, ResidualConfig):
             raise TypeError(f"predict_residual needs a residual policy; this one is {self.type!r}")
@@ -212,7 +216,11 @@ class PolicyHandle:
             raise ObservationError(f"next_base_action must be a finite (7,) pose, got {base!r}")
         with torch.inference_mode():
             r = self.model.predict(images, pose, torch.tensor(base, dtype=torch.float32, device=self.device)[None])
-        raw = _check_finite("residual", r, self.type)[0]
+        return _check_finite("residual", r, self.type)[0]
+
+    def _bound(self, raw: np.ndarray) -> np.ndarray:
+        """``raw`` clipped to the config's ``max_dp_m`` / ``max_dr_rad``; clips are counted and logged."""
+        cfg = self.config
         bounded, clipped = clip_residual(raw, cfg.max_dp_m, cfg.max_dr_rad)
         if clipped:
             self.clip_count += 1
@@ -221,6 +229,33 @@ class PolicyHandle:
                             "|dr| = %.4g rad; %d clips so far)", cfg.max_dp_m, cfg.max_dr_rad,
                             np.linalg.norm(raw[:3]), np.linalg.norm(raw[3:]), self.clip_count)
         return bounded
+
+
+class ResidualEnsemble(PolicyHandle):
+    """Several residual policies as one: ``dA = clip(mean_m dA_m)`` (the members' unbounded outputs averaged,
+    then bounded once with the first member's limits). Not in the paper: independently trained residuals
+    disagree in closed loop far more than their losses do, and the mean is less seed-dependent than a member.
+    """
+
+    def __init__(self, members: Sequence[PolicyHandle]) -> None:
+        members = list(members)
+        if len(members) < 2:
+            raise ValueError(f"an ensemble needs at least 2 residual policies, got {len(members)}")
+        first = members[0].config
+        for i, m in enumerate(members):
+            if not isinstance(m.config, ResidualConfig):
+                raise TypeError(f"ensemble member {i} is a {m.type!r} policy, not a residual")
+            if (tuple(m.config.cameras), tuple(m.config.image_hw)) != (tuple(first.cameras), tuple(first.image_hw)):
+                raise ValueError(f"ensemble member {i} reads cameras {m.config.cameras} at {m.config.image_hw}, "
+                                 f"member 0 {first.cameras} at {first.image_hw}")
+        super().__init__(members[0].model, members[0].device, meta={"ensemble": [m.meta for m in members]})
+        self.members = members
+
+    def __repr__(self) -> str:
+        return f"ResidualEnsemble({len(self.members)} residual policies)"
+
+    def raw_residual(self, obs: Mapping[str, Any], next_base_action: Any) -> np.ndarray:
+        return np.mean([m.raw_residual(obs, next_base_action) for m in self.members], axis=0)
 
 
 def build_policy(config: PolicyConfig, device: str | torch.device = "cpu") -> PolicyHandle:
@@ -238,6 +273,16 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu", config: Po
     dev = resolve_device(device)
     model, ckpt = load_model(path, dev, config=config, expect_type=expect_type)
     return PolicyHandle(model, dev, meta=ckpt.get("meta"))
+
+
+def load_residual(paths: str | Path | Sequence[str | Path], device: str | torch.device = "cpu") -> PolicyHandle:
+    """One residual checkpoint, or several as a :class:`ResidualEnsemble`."""
+    if isinstance(paths, (str, Path)):
+        paths = [paths]
+    handles = [load_policy(p, device, expect_type="residual") for p in paths]
+    if not handles:
+        raise ValueError("no residual checkpoint given")
+    return handles[0] if len(handles) == 1 else ResidualEnsemble(handles)
 
 
 class BasePolicyRunner:
