@@ -19,6 +19,7 @@ One JSON object on stdout.
 """
 import argparse
 import json
+import sys
 
 import numpy as np
 import torch
@@ -45,20 +46,20 @@ def main() -> None:
         x, a_hat, res = (r.arrays[k][:, :3] for k in ("ee_pose", "base_action", "residual"))
         below = (x[:, 2] - aligned[2]) < 1e-3 * args.below_mm
         hold, e = x - a_hat, aligned[None, :3] - x  # (T, 3)
+        row = {"seed": seed, "termination": r.termination, "steps_below": int(below.sum()),
+               "final_abs_e_y_mm": round(1e3 * abs(float(e[-1, 1])), 2),
+               "final_height_mm": round(1e3 * float(x[-1, 2] - aligned[2]), 2),  # TCP above its aligned pose
+               "last50_dA_z_mm": round(1e3 * float(res[-50:, 2].mean()), 2),
+               "last50_hold_z_mm": round(1e3 * float(hold[-50:, 2].mean()), 2),
+               "median_abs_e_y_mm": None, "median_abs_miss_y_mm": None}
         if below.any():
             hold_all.append(hold[below, 1])
             e_all.append(e[below, 1])
             res_all.append(res[below, 1])
-        rows.append({"seed": seed, "termination": r.termination, "steps_below": int(below.sum()),
-                     "final_abs_e_y_mm": round(1e3 * abs(float(e[-1, 1])), 2),
-                     "final_height_mm": round(1e3 * float(x[-1, 2] - aligned[2]), 2),  # TCP above its aligned pose
-                     "last50_dA_z_mm": round(1e3 * float(res[-50:, 2].mean()), 2),
-                     "last50_hold_z_mm": round(1e3 * float(hold[-50:, 2].mean()), 2),
-                     "median_abs_e_y_mm": round(1e3 * float(np.median(np.abs(e[below, 1]))), 2) if below.any() else None,
-                     "median_abs_miss_y_mm": round(1e3 * float(np.median(np.abs(res[below, 1] - hold[below, 1]
-                                                                              - e[below, 1]))), 2)
-                     if below.any() else None})
-        print(json.dumps(rows[-1]), file=__import__("sys").stderr, flush=True)
+            row["median_abs_e_y_mm"] = round(1e3 * float(np.median(np.abs(e_all[-1]))), 2)
+            row["median_abs_miss_y_mm"] = round(1e3 * float(np.median(np.abs(res_all[-1] - hold_all[-1] - e_all[-1]))), 2)
+        rows.append(row)
+        print(json.dumps(row), file=sys.stderr, flush=True)
     h, e, d = (np.concatenate(v) for v in (hold_all, e_all, res_all))
     coef, *_ = np.linalg.lstsq(np.stack([h, e], axis=1), d, rcond=None)
     out = {"task": args.task, "policy": args.policy, "residual": args.residual, "below_mm": args.below_mm,

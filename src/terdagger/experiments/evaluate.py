@@ -6,6 +6,7 @@ recorded with (those start at 0).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -107,8 +108,8 @@ def _trial(args) -> tuple[int, bool, str, int, int, float, float, list[float]]:
     return seed, bool(r.success), str(r.termination), int(r.steps), int(r.residual_clips), depth_mm, lateral_mm, offset_mm
 
 
-def evaluate_policy(task: str, policy: str | Path, residual: str | Path | None = None, episodes: int = 50,
-                    seed0: int = EVAL_SEED0, workers: int = 1, threads: int = 1, progress=None,
+def evaluate_policy(task: str, policy: str | Path, residual: str | Path | Sequence[str | Path] | None = None,
+                    episodes: int = 50, seed0: int = EVAL_SEED0, workers: int = 1, threads: int = 1, progress=None,
                     max_steps: int | None = None, backend: str = "process") -> EvalResult:
     """Roll out ``policy`` (+ ``residual``: one checkpoint or several, averaged) on ``episodes`` seeds
     ``seed0, seed0 + 1, ...``."""

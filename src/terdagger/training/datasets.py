@@ -205,30 +205,32 @@ class ResidualDataset(_EpisodeDataset):
                  cameras: Sequence[str], image_hw: tuple[int, int], aux_offset: bool = False,
                  region: bool = False) -> None:
         super().__init__(sources, episodes, cameras, image_hw)
-        self.codes: list[np.ndarray] | None = None  # per episode: (T,) region codes (region only)
-        if region:
-            _require_keys(self.sources, (REGION_KEY,), "per-sample region codes")
-            self.codes = [self._codes(j, i) for j, i in self.episodes]
+        self._codes: list[np.ndarray] | None = None  # per episode: (T,) region codes, read on first use
+        self.codes = self._episode_codes("per-sample region codes") if region else None  # (region only)
         self.end_xy: list[np.ndarray] | None = None  # per episode: p^h_end,xy (aux_offset only)
         if aux_offset:
-            _require_keys(self.sources, (REGION_KEY,), "the auxiliary offset target")
             self.end_xy = []
-            for k, (j, i) in enumerate(self.episodes):
-                human = np.flatnonzero(self._codes(j, i) == HUMAN_REGION)
+            for k, codes in enumerate(self._episode_codes("the auxiliary offset target")):
+                human = np.flatnonzero(codes == HUMAN_REGION)
                 if human.size == 0:
+                    j, i = self.episodes[k]
                     raise DatasetError(f"episode {i} of data source {j} has no human-region samples: the auxiliary "
                                        "offset target needs the demonstration's end pose")
                 self.end_xy.append(self.lowdim[k]["ee_pose"][human[-1], :2].copy())
 
-    def _codes(self, j: int, i: int) -> np.ndarray:
-        """Region codes ``(T,)`` of episode ``i`` of source ``j``."""
-        return np.asarray(self.sources[j].array(REGION_KEY)[self.sources[j].episode_slice(i)]).reshape(-1)
+    def _episode_codes(self, what: str) -> list[np.ndarray]:
+        """Region codes ``(T,)`` of every episode, read once; ``what`` names the need in the error for stores
+        without them."""
+        if self._codes is None:
+            _require_keys(self.sources, (REGION_KEY,), what)
+            self._codes = [np.asarray(self.sources[j].array(REGION_KEY)[self.sources[j].episode_slice(i)]).reshape(-1)
+                           for j, i in self.episodes]
+        return self._codes
 
     @cached_property
     def _region_items(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Every step's ``(episode, step, region code)``, read once (only ``region`` sampling needs them)."""
-        _require_keys(self.sources, (REGION_KEY,), "sampling 'region'")
-        codes = [self._codes(j, i) for j, i in self.episodes]  # per episode: (T,) region code
+        """Every step's ``(episode, step, region code)`` (only ``region`` sampling needs them)."""
+        codes = self._episode_codes("sampling 'region'")  # per episode: (T,) region code
         return (np.concatenate([np.full(len(c), k) for k, c in enumerate(codes)]),
                 np.concatenate([np.arange(len(c)) for c in codes]), np.concatenate(codes))
 
