@@ -2,6 +2,7 @@
 evaluation -> a TER-DAgger round (corrections, residual data, residual training) -> evaluation."""
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from terdagger.data import EpisodeStore
+from terdagger.experiments.dagger import RoundConfig
 
 CLI = [sys.executable, "-m", "terdagger.cli"]
 TINY = ["--set", "image_hw=48,64", "--set", "cnn_channels=8,8,8", "--set", "d_model=32", "--set", "n_heads=2",
@@ -63,6 +65,24 @@ def test_tiny_loop_end_to_end(tmp_path):
     assert s2["round"] == 2 and s2["rollout_residual"] == summary["residual"] and len(s2["residual_data"]) == 2
     assert len(EpisodeStore.open(tmp_path / "round" / "corrections.zarr")) == 1  # round 1 untouched
     assert json.loads(next((tmp_path / "round").glob("round_*.json")).read_text())["interventions"]["rollouts"] == 1
+    _check_rounds_on_a_finished_round1(ckpt, summary, r2, tmp_path)
+
+
+def _check_rounds_on_a_finished_round1(ckpt, summary, r2, tmp_path):
+    """--round1 puts rounds 2.. on a round 1 run elsewhere; a round already evaluated with the same inputs is
+    read back, not rolled out, trained or evaluated again."""
+    other = tmp_path / "more_rounds"
+    shutil.copytree(r2, other / "round_2")
+    s2_path = next((other / "round_2").glob("round_*.json"))
+    before = s2_path.stat().st_mtime_ns
+    run("dagger", "--task", "usb", "--policy", str(ckpt), "--out", str(other), "--corrections", "1",
+        "--threshold", "-1", "--residual-epochs", "1", "--eval-episodes", "1", "--eval-max-steps", "15", "--rounds", "2",
+        "--round1", summary["residual"], summary["residual_store"], *TINY)
+    assert s2_path.stat().st_mtime_ns == before and not (other / "corrections.zarr").exists()
+    with pytest.raises(ValueError, match="rounds >= 2"):
+        RoundConfig("usb", str(ckpt), str(other), round1=(summary["residual"], summary["residual_store"]))
+    with pytest.raises(FileNotFoundError, match="round 1 artifact"):
+        RoundConfig("usb", str(ckpt), str(other), rounds=2, round1=(str(tmp_path / "no.pt"), summary["residual_store"]))
 
 
 def _check_human_from(corr, res_store, tmp_path):

@@ -409,11 +409,20 @@ class RoundConfig:
     human: HumanModel = field(default_factory=HumanModel)
     rounds: int = 1
     human_from: str = DEFAULT_HUMAN_FROM  # where X_h starts: the first insertion step (the paper) or the approach pose
+    # a round 1 finished elsewhere (e.g. a reproduction's ``ter`` stage): its (residual checkpoint, residual
+    # store); then ``out`` holds rounds 2..rounds only
+    round1: tuple[str, str] | None = None
 
     def __post_init__(self) -> None:
         if self.rounds < 1:
             raise ValueError(f"rounds must be >= 1, got {self.rounds}")
         _check_human_from(self.human_from)
+        if self.round1 is not None:
+            if self.rounds < 2:
+                raise ValueError("round1 is a finished first round: ask for rounds >= 2 on top of it")
+            for path in self.round1:
+                if not Path(path).exists():
+                    raise FileNotFoundError(f"round 1 artifact {path} does not exist")
 
 
 def round_dir(out: str | Path, r: int) -> Path:
@@ -425,14 +434,30 @@ def run_round(cfg: RoundConfig, console=None) -> dict:
     """Run (or resume) every round of ``cfg``; each writes ``round_<tag>.json`` in its folder. Returns the
     last round's summary, with ``rounds`` listing every round's success rate."""
     residual, stores, history, summary = None, [], [], {}
-    for r in range(1, cfg.rounds + 1):
-        summary = _one_round(cfg, r, residual, stores, console)
+    first = 1
+    if cfg.round1 is not None:
+        residual, store = cfg.round1
+        stores.append(store)
+        first = 2
+    for r in range(first, cfg.rounds + 1):
+        summary = _finished_round(cfg, r, residual, stores) or _one_round(cfg, r, residual, stores, console)
         residual = summary["residual"]
         stores.append(summary["residual_store"])
         history.append({"round": r, "success_rate": summary["success_rate"], "ci95": summary["ci95"],
                         "interventions": summary["interventions"]["interventions"]})
     summary["rounds"] = history
     return summary
+
+
+def _finished_round(cfg: RoundConfig, r: int, residual: str | None, stores: list[str]) -> dict | None:
+    """Round ``r``'s summary when it was already run to its evaluation with the same inputs, else None."""
+    path = round_dir(cfg.out, r) / f"round_{residual_tag(cfg.regions, cfg.n_points, cfg.human_from)}.json"
+    if not path.exists():
+        return None
+    summary = json.loads(path.read_text())
+    same = (summary.get("rollout_residual") == residual and summary.get("residual_data", [])[:-1] == list(stores)
+            and len(summary.get("eval", {}).get("seeds", [])) == cfg.eval_episodes)
+    return summary if same else None
 
 
 def _one_round(cfg: RoundConfig, r: int, residual: str | None, stores: list[str], console=None) -> dict:
