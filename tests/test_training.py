@@ -370,3 +370,46 @@ def test_base_action_noise_moves_the_base_action_and_not_the_commanded_pose(data
     assert a == b and c != a
     with pytest.raises(PolicyConfigError, match="base_action_noise_m"):
         dataclasses.replace(cfg.policy, base_action_noise_m=-0.001)
+
+
+def test_a_current_anchored_residual_learns_the_same_commanded_pose_from_the_current_one(data, tmp_path):
+    """position_anchor="current": the head's target is A_hat_p + dp - x_t,p (checked against that sum and the
+    inverse), residual_scale is fitted on those targets, and predict() hands back the base-relative residual,
+    so an untrained (zero-head) residual holds the current position and a hold label costs nothing."""
+    from terdagger.policies.residual import anchor_residual, residual_stat_arrays, unanchor_residual
+
+    rng = np.random.default_rng(0)
+    res, x, a = rng.normal(size=(5, 6)) * 0.01, rng.normal(size=(5, 7)), rng.normal(size=(5, 7))
+    anchored = anchor_residual(res, x, a, "current")
+    np.testing.assert_allclose(anchored[:, :3], a[:, :3] + res[:, :3] - x[:, :3], rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(anchored[:, 3:], res[:, 3:])
+    np.testing.assert_allclose(unanchor_residual(anchored, x, a, "current"), res, rtol=0, atol=1e-15)
+    assert anchor_residual(res, x, a, "base") is res
+    with pytest.raises(ValueError, match="anchor"):
+        anchor_residual(res, x, a, "world")
+    arrays = {"residual": res, "ee_pose": x, "action": a}
+    np.testing.assert_array_equal(residual_stat_arrays(arrays, "current")["residual"], anchored)
+
+    phases = [[0] * 4 + [1] + [2] * 6 + [3] * 3]
+    store = _region_store(tmp_path / "anchor.zarr", phases)
+    cfg = tiny_train_config("residual", [str(tmp_path / "anchor.zarr")], tmp_path / "run", epochs=1, val_frac=0.0)
+    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, position_anchor="current"))
+    model = load_policy(train(cfg)).model
+    ds = ResidualDataset([store], all_episodes([store]), ("front", "wrist"), HW)
+    st = residual_stat_arrays(ds.stat_arrays(), "current")["residual"]
+    torch.testing.assert_close(model.normalizer.residual_scale[:3].double(),
+                               torch.from_numpy(np.maximum(np.sqrt((st[:, :3] ** 2).mean(0)), 1e-4)),
+                               rtol=1e-5, atol=1e-9)
+    batch = {k: torch.stack([ds[(0, s)][k] for s in range(len(phases[0]))])
+             for k in ("images", "ee_pose", "base_action", "residual")}
+    torch.nn.init.zeros_(model.head.weight)
+    torch.nn.init.zeros_(model.head.bias)
+    model.eval()
+    with torch.no_grad():
+        hold = model.predict(batch["images"], batch["ee_pose"], batch["base_action"])
+        torch.testing.assert_close(hold[:, :3], batch["ee_pose"][:, :3] - batch["base_action"][:, :3])
+        assert not hold[:, 3:].any()
+        assert float(model.compute_loss({**batch, "residual": hold})["loss"]) < 1e-6
+        assert float(model.compute_loss(batch)["loss"]) > 1e-3
+    with pytest.raises(PolicyConfigError, match="position_anchor"):
+        dataclasses.replace(cfg.policy, position_anchor="world")

@@ -27,6 +27,7 @@ from typing import Any, ClassVar
 POLICY_TYPES: tuple[str, ...] = ("act", "filic", "base", "residual")
 BACKBONES: tuple[str, ...] = ("resnet18", "small_cnn")
 CAMERAS: tuple[str, ...] = ("front", "wrist")
+POSITION_ANCHORS: tuple[str, ...] = ("base", "current")  # ResidualConfig.position_anchor
 
 
 class PolicyConfigError(ValueError):
@@ -181,10 +182,18 @@ class ResidualConfig:
     # the post region by the image offset with x_t ~ A_hat; no sample has both, so a rollout that the residual
     # has moved part of the way is held where it is. With it the samples show that the two add.
     base_action_noise_m: float = 0.0
+    # Not in the paper ("base" = the paper: A_exec,p = A_hat_p + dp): what the output's position is relative to.
+    # "current": the network outputs dp' = (A_hat_p + dp) - x_t,p and A_exec,p = x_t,p + dp' (the same label,
+    # re-expressed; the rotation stays relative to A_hat). Closed loop at 50 Hz an under-fitted gain on the
+    # image-visible error then only slows the convergence onto the socket, where relative to A_hat an
+    # under-fitted hold term (x_t - A_hat, fitted 0.4-0.6 instead of 1) shrinks the fixed point itself.
+    position_anchor: str = "base"
 
     def __post_init__(self) -> None:
         _check_common_vision(self)
         _check_positive_int("n_layers", self.n_layers)
+        _check(self.position_anchor in POSITION_ANCHORS,
+               f"position_anchor must be one of {POSITION_ANCHORS}, got {self.position_anchor!r}")
         _check(isinstance(self.base_action_noise_m, (int, float)) and 0 <= self.base_action_noise_m < 0.05,
                f"base_action_noise_m must be in [0, 0.05) m, got {self.base_action_noise_m!r}")
         _check(isinstance(self.aux_offset_weight, (int, float)) and self.aux_offset_weight >= 0,

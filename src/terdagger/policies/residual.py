@@ -12,6 +12,10 @@ times the weight, is added to the residual's. The executed residual never reads 
 With ``base_action_noise_m > 0`` (not in the paper) training perturbs the base action of every non-pre
 sample, ``A_hat' = A_hat + delta``, ``dA' = dA - delta`` with ``delta ~ N(0, sigma^2 I_3)`` [m]
 (:func:`perturb_base_action`): the same commanded pose, reached from another base action.
+With ``position_anchor="current"`` (not in the paper) the head's position is relative to the current pose,
+``dp' = (A_hat_p + dp) - x_t,p`` (:func:`anchor_residual`), and :meth:`ResidualModel.predict` turns it back
+into ``dp`` (:func:`unanchor_residual`), so the runtime, the bound and ensembles see the usual residual;
+an untrained one then holds the current position (``dA_p = x_t,p - A_hat_p``).
 Composition (world frame): ``p = p_base + dp``, ``q = exp(dr) * q_base`` (:func:`compose_residual`).
 """
 
@@ -64,15 +68,17 @@ class ResidualModel(nn.Module):
         return self.head(self._encode(images, ee_pose, base_action))  # (B, 6)
 
     def predict(self, images: torch.Tensor, ee_pose: torch.Tensor, base_action: torch.Tensor) -> torch.Tensor:
-        """Unbounded residual ``[dp m, dr rad]`` ``(B, 6)``."""
-        return self.normalizer.unnormalize_residual(self.forward_normalized(images, ee_pose, base_action))
+        """Unbounded residual ``[dp m, dr rad]`` ``(B, 6)`` relative to ``base_action`` (whatever the anchor)."""
+        out = self.normalizer.unnormalize_residual(self.forward_normalized(images, ee_pose, base_action))
+        return unanchor_residual(out, ee_pose, base_action, self.config.position_anchor)
 
     def predict_with_aux_offset(self, images: torch.Tensor, ee_pose: torch.Tensor,
                                 base_action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """:meth:`predict` ``(B, 6)`` and, from the same encoding, the auxiliary head's lateral offset
         ``p^h_end,xy - A_hat_xy`` ``(B, 2)`` [m] (None without an auxiliary head)."""
         cls = self._encode(images, ee_pose, base_action)  # (B, D)
-        residual = self.normalizer.unnormalize_residual(self.head(cls))
+        residual = unanchor_residual(self.normalizer.unnormalize_residual(self.head(cls)), ee_pose, base_action,
+                                     self.config.position_anchor)
         if self.aux_head is None:
             return residual, None
         return residual, self.aux_head(cls) * self.normalizer.residual_scale[:2]
@@ -83,7 +89,8 @@ class ResidualModel(nn.Module):
             batch = perturb_base_action(batch, self.config.base_action_noise_m)
         cls = self._encode(batch["images"], batch["ee_pose"], batch["base_action"])  # (B, D)
         pred = self.head(cls)  # (B, 6)
-        target = self.normalizer.normalize_residual(batch["residual"])  # (B, 6)
+        label = anchor_residual(batch["residual"], batch["ee_pose"], batch["base_action"], self.config.position_anchor)
+        target = self.normalizer.normalize_residual(label)  # (B, 6)
         l1 = (pred - target).abs().mean()
         if self.aux_head is None:
             return {"loss": l1, "residual_l1": l1}
@@ -95,6 +102,45 @@ class ResidualModel(nn.Module):
 
 
 PRE_REGION = 0  # terdagger.editing.REGIONS.index("pre")
+
+
+def anchor_residual(residual, ee_pose, base_action, anchor: str):
+    """A residual relative to ``base_action`` ``(..., 6)`` -> the head's target for ``anchor``.
+
+    "base": unchanged. "current": ``dp' = A_hat_p + dp - x_t,p`` (the commanded position from the current
+    one; ``dr`` unchanged). Torch tensors or numpy arrays; the inverse is :func:`unanchor_residual`.
+    """
+    if anchor == "base":
+        return residual
+    if anchor != "current":
+        raise ValueError(f"unknown position anchor {anchor!r}")
+    shift = base_action[..., :3] - ee_pose[..., :3]  # A_hat_p - x_t,p
+    return _shift_position(residual, shift)
+
+
+def unanchor_residual(residual, ee_pose, base_action, anchor: str):
+    """The head's output for ``anchor`` -> a residual relative to ``base_action`` (``dp = x_t,p + dp' - A_hat_p``)."""
+    if anchor == "base":
+        return residual
+    if anchor != "current":
+        raise ValueError(f"unknown position anchor {anchor!r}")
+    shift = ee_pose[..., :3] - base_action[..., :3]  # x_t,p - A_hat_p
+    return _shift_position(residual, shift)
+
+
+def _shift_position(residual, shift):
+    if isinstance(residual, torch.Tensor):
+        return torch.cat([residual[..., :3] + shift.to(residual.dtype), residual[..., 3:]], dim=-1)
+    residual = np.asarray(residual)
+    return np.concatenate([residual[..., :3] + shift, residual[..., 3:]], axis=-1)
+
+
+def residual_stat_arrays(arrays: dict[str, np.ndarray], anchor: str) -> dict[str, np.ndarray]:
+    """A residual dataset's ``stat_arrays()`` (``action`` = A_hat) with the labels the head is trained on,
+    so that ``residual_scale`` is the scale of what it outputs."""
+    if anchor == "base" or "residual" not in arrays:
+        return arrays
+    return {**arrays, "residual": anchor_residual(arrays["residual"], arrays["ee_pose"], arrays["action"], anchor)}
 
 
 def perturb_base_action(batch: dict[str, torch.Tensor], sigma_m: float,

@@ -41,6 +41,7 @@ from terdagger.policies.checkpoint import (
 from terdagger.policies.config import ResidualConfig, config_diff
 from terdagger.policies.errors import CheckpointMismatchError
 from terdagger.policies.normalization import fit_stats
+from terdagger.policies.residual import residual_stat_arrays
 from terdagger.policies.runtime import resolve_device
 from terdagger.training.config import TrainConfig
 from terdagger.training.datasets import ChunkDataset, EpisodeSource, ResidualDataset, all_episodes, split_episodes
@@ -169,7 +170,10 @@ def train(config: TrainConfig) -> Path:
     elif config.init:
         _init_from(model, config)
     else:
-        model.normalizer.load_stats(fit_stats(train_ds.stat_arrays()))
+        arrays = train_ds.stat_arrays()
+        if isinstance(config.policy, ResidualConfig):
+            arrays = residual_stat_arrays(arrays, config.policy.position_anchor)
+        model.normalizer.load_stats(fit_stats(arrays))
         if config.backbone_weights:
             for net in model.images.backbones:
                 load_resnet18_weights(net, config.backbone_weights)
