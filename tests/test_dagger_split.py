@@ -46,6 +46,8 @@ def test_round_config_and_tag_carry_where_the_demonstration_starts() -> None:
     assert RoundConfig("usb", "p.pt", "out", human_from="approach").human_from == "approach"
     with pytest.raises(ValueError, match="human_from"):
         RoundConfig("usb", "p.pt", "out", human_from="settle")
+    with pytest.raises(ValueError, match="residual_seeds"):
+        RoundConfig("usb", "p.pt", "out", residual_seeds=0)
 
 
 def test_a_bad_start_fails_before_any_store_is_written(tmp_path) -> None:

@@ -2,9 +2,9 @@
 evaluation -> a TER-DAgger round (corrections, residual data, residual training) -> evaluation."""
 
 import json
-import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -65,20 +65,28 @@ def test_tiny_loop_end_to_end(tmp_path):
     assert s2["round"] == 2 and s2["rollout_residual"] == summary["residual"] and len(s2["residual_data"]) == 2
     assert len(EpisodeStore.open(tmp_path / "round" / "corrections.zarr")) == 1  # round 1 untouched
     assert json.loads(next((tmp_path / "round").glob("round_*.json")).read_text())["interventions"]["rollouts"] == 1
-    _check_rounds_on_a_finished_round1(ckpt, summary, r2, tmp_path)
+    _check_rounds_on_a_finished_round1(ckpt, summary, tmp_path)
 
 
-def _check_rounds_on_a_finished_round1(ckpt, summary, r2, tmp_path):
-    """--round1 puts rounds 2.. on a round 1 run elsewhere; a round already evaluated with the same inputs is
-    read back, not rolled out, trained or evaluated again."""
+def _check_rounds_on_a_finished_round1(ckpt, summary, tmp_path):
+    """--round1 puts round 2 on a round 1 run elsewhere; --residual-seeds 2 trains two residuals on the same
+    samples and evaluates their mean; a round already evaluated with the same inputs is read back, not rolled
+    out, trained or evaluated again."""
     other = tmp_path / "more_rounds"
-    shutil.copytree(r2, other / "round_2")
+    args = ["dagger", "--task", "usb", "--policy", str(ckpt), "--out", str(other), "--corrections", "1",
+            "--threshold", "-1", "--residual-epochs", "1", "--eval-episodes", "1", "--eval-max-steps", "15",
+            "--rounds", "2", "--residual-seeds", "2", "--round1", summary["residual"], summary["residual_store"], *TINY]
+    run(*args)
+    assert not (other / "corrections.zarr").exists()  # round 1 is the given one
+    assert EpisodeStore.open(other / "round_2" / "corrections.zarr").meta["residual"] == summary["residual"]
     s2_path = next((other / "round_2").glob("round_*.json"))
+    s2 = json.loads(s2_path.read_text())
+    assert s2["rollout_residual"] == summary["residual"] and s2["residual_data"][0] == summary["residual_store"]
+    assert len(s2["residual"]) == 2 and s2["eval"]["residual"] == s2["residual"]
+    assert s2["residual"][1].endswith("_seed1/last.pt") and all(Path(p).is_file() for p in s2["residual"])
     before = s2_path.stat().st_mtime_ns
-    run("dagger", "--task", "usb", "--policy", str(ckpt), "--out", str(other), "--corrections", "1",
-        "--threshold", "-1", "--residual-epochs", "1", "--eval-episodes", "1", "--eval-max-steps", "15", "--rounds", "2",
-        "--round1", summary["residual"], summary["residual_store"], *TINY)
-    assert s2_path.stat().st_mtime_ns == before and not (other / "corrections.zarr").exists()
+    run(*args)
+    assert s2_path.stat().st_mtime_ns == before
     with pytest.raises(ValueError, match="rounds >= 2"):
         RoundConfig("usb", str(ckpt), str(other), round1=(summary["residual"], summary["residual_store"]))
     with pytest.raises(FileNotFoundError, match="round 1 artifact"):

@@ -97,7 +97,8 @@ def _cmd_dagger(args) -> int:
     run_round(RoundConfig(args.task, str(args.policy), str(args.out), args.corrections, args.profile, args.threshold,
                           args.n_points, tuple(args.regions), args.residual_epochs, dict(args.overrides or []),
                           args.eval_episodes, args.eval_max_steps, args.workers, rounds=args.rounds,
-                          human_from=args.human_from, round1=tuple(args.round1) if args.round1 else None))
+                          human_from=args.human_from, round1=tuple(args.round1) if args.round1 else None,
+                          residual_seeds=args.residual_seeds))
     return 0
 
 
@@ -234,6 +235,9 @@ def build_parser(full_train: bool = True) -> argparse.ArgumentParser:
     dg.add_argument("--rounds", type=int, default=1,
                     help="DAgger rounds (default 1, as in the paper); round r >= 2 rolls out base + the previous "
                          "residual, in OUT/round_r, and trains on the samples of all rounds so far")
+    dg.add_argument("--residual-seeds", type=int, default=1,
+                    help="residuals per round, trained with seeds 0..K-1 on the same samples; K > 1 evaluates their "
+                         "mean (and rolls out the next round with it); not in the paper")
     dg.add_argument("--round1", nargs=2, metavar=("RESIDUAL", "STORE"), default=None,
                     help="a first round finished elsewhere (e.g. a reproduction's WORK/TASK/ter): its residual "
                          "checkpoint and residual-sample store; OUT then holds rounds 2..R (needs --rounds >= 2)")

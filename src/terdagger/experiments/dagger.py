@@ -47,7 +47,7 @@ class CollectConfig:
     seed0: int = DAGGER_SEED0
     max_rollouts: int = 400
     human: HumanModel = field(default_factory=HumanModel)
-    residual: str | None = None  # round >= 2: roll out base + this residual
+    residual: str | list[str] | None = None  # round >= 2: roll out base + this residual (a list: their mean)
 
     def __post_init__(self) -> None:
         if self.trigger not in TRIGGERS:
@@ -131,7 +131,7 @@ def collect_corrections(cfg: CollectConfig, progress=None, runner=None, env=None
     meta = {"task": cfg.task, "fps": 50, "kind": "corrections", "policy": str(cfg.policy), "trigger": cfg.trigger,
             "human": json.loads(json.dumps(asdict(cfg.human), default=str))}
     if cfg.residual is not None:  # (absent in round 1: stores from before rounds existed stay compatible)
-        meta["residual"] = str(cfg.residual)
+        meta["residual"] = str(cfg.residual) if isinstance(cfg.residual, (str, Path)) else [str(p) for p in cfg.residual]
     store = EpisodeStore.create(cfg.out, meta=meta, image_hw=hw, exist_ok=True, extra_keys={"base_action": pose_key()})
     log_path = Path(cfg.out).with_suffix(".rollouts.jsonl")
     log = _read_log(log_path)
@@ -412,11 +412,17 @@ class RoundConfig:
     # a round 1 finished elsewhere (e.g. a reproduction's ``ter`` stage): its (residual checkpoint, residual
     # store); then ``out`` holds rounds 2..rounds only
     round1: tuple[str, str] | None = None
+    # residuals per round, trained with seeds 0..K-1 on the same samples; K > 1 evaluates (and rolls the next
+    # round out with) their mean, a ResidualEnsemble (not in the paper: one residual's closed-loop success
+    # varies with its training seed far more than its loss does)
+    residual_seeds: int = 1
 
     def __post_init__(self) -> None:
         if self.rounds < 1:
             raise ValueError(f"rounds must be >= 1, got {self.rounds}")
         _check_human_from(self.human_from)
+        if not (isinstance(self.residual_seeds, int) and self.residual_seeds >= 1):
+            raise ValueError(f"residual_seeds must be an int >= 1, got {self.residual_seeds!r}")
         if self.round1 is not None:
             if self.rounds < 2:
                 raise ValueError("round1 is a finished first round: ask for rounds >= 2 on top of it")
@@ -455,8 +461,10 @@ def _finished_round(cfg: RoundConfig, r: int, residual: str | None, stores: list
     if not path.exists():
         return None
     summary = json.loads(path.read_text())
+    trained = summary.get("residual")
     same = (summary.get("rollout_residual") == residual and summary.get("residual_data", [])[:-1] == list(stores)
-            and len(summary.get("eval", {}).get("seeds", [])) == cfg.eval_episodes)
+            and len(summary.get("eval", {}).get("seeds", [])) == cfg.eval_episodes
+            and (1 if isinstance(trained, str) else len(trained or [])) == cfg.residual_seeds)
     return summary if same else None
 
 
@@ -490,8 +498,10 @@ def _one_round(cfg: RoundConfig, r: int, residual: str | None, stores: list[str]
     times["residual_data_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     data = [*stores, str(res_store)]
-    res_ckpt = train_or_resume(cfg.profile, "residual", data, out / f"residual_{tag}",
-                               epochs=cfg.residual_epochs, overrides=cfg.residual_overrides)
+    ckpts = [str(train_or_resume(cfg.profile, "residual", data, out / (f"residual_{tag}" + (f"_seed{k}" if k else "")),
+                                 epochs=cfg.residual_epochs, overrides=cfg.residual_overrides, seed=k))
+             for k in range(cfg.residual_seeds)]
+    res_ckpt = ckpts[0] if len(ckpts) == 1 else ckpts
     times["residual_train_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     with Progress(console=console) as prog:
@@ -500,7 +510,7 @@ def _one_round(cfg: RoundConfig, r: int, residual: str | None, stores: list[str]
                              progress=lambda: prog.advance(bar), max_steps=cfg.eval_max_steps)
     times["eval_s"] = time.perf_counter() - t0
     summary = {"task": cfg.task, "round": r, "policy": cfg.policy, "rollout_residual": residual,
-               "residual": str(res_ckpt), "residual_store": str(res_store), "residual_data": data,
+               "residual": res_ckpt, "residual_store": str(res_store), "residual_data": data,
                "n_points": cfg.n_points, "regions": list(cfg.regions), "success_rate": ev.rate, "ci95": list(ev.ci95),
                "interventions": rollout_stats(corr_path), "eval": ev.to_json(), "stage_seconds": times}
     (out / f"round_{tag}.json").write_text(json.dumps(summary, indent=1))
