@@ -1,6 +1,6 @@
 """What the residual does in closed loop: its lateral output against the two parts of the ideal correction.
 
-    python scripts/residual_rollout_trace.py TASK BASE.pt RESIDUAL.pt SEED [SEED ...] > trace.json
+    python scripts/residual_rollout_trace.py TASK BASE.pt RESIDUAL.pt[,RESIDUAL2.pt ...] SEED [SEED ...] > trace.json
 
 Runs base + residual from each seed (as ``terdagger eval`` does) and, at every step where the TCP is below
 ``--below-mm`` above its aligned pose at the socket top (privileged, ``env.target_tcp_pose``), splits the
@@ -32,12 +32,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("task")
     ap.add_argument("policy")
-    ap.add_argument("residual")
+    ap.add_argument("residual", help="residual checkpoint; several, comma-separated: their mean (an ensemble)")
     ap.add_argument("seeds", type=int, nargs="+")
     ap.add_argument("--below-mm", type=float, default=60.0, help="steps with the TCP under this height [mm]")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    runner = make_runner(args.policy, args.residual)
+    residual = args.residual.split(",") if "," in args.residual else args.residual
+    runner = make_runner(args.policy, residual)
     env = make_env_for(args.task, runner)
     rows, hold_all, e_all, res_all = [], [], [], []
     for seed in args.seeds:
@@ -62,7 +63,7 @@ def main() -> None:
         print(json.dumps(row), file=sys.stderr, flush=True)
     h, e, d = (np.concatenate(v) for v in (hold_all, e_all, res_all))
     coef, *_ = np.linalg.lstsq(np.stack([h, e], axis=1), d, rcond=None)
-    out = {"task": args.task, "policy": args.policy, "residual": args.residual, "below_mm": args.below_mm,
+    out = {"task": args.task, "policy": args.policy, "residual": residual, "below_mm": args.below_mm,
            "steps": int(len(d)), "fit_dA_y": {"a_hold": round(float(coef[0]), 3), "b_image_error": round(float(coef[1]), 3)},
            "std_mm": {"hold_y": round(1e3 * float(h.std()), 2), "e_y": round(1e3 * float(e.std()), 2)},
            "trials": rows}
