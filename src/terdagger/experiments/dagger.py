@@ -455,17 +455,22 @@ def run_round(cfg: RoundConfig, console=None) -> dict:
     return summary
 
 
-def _finished_round(cfg: RoundConfig, r: int, residual: str | None, stores: list[str]) -> dict | None:
+def _round_inputs(cfg: RoundConfig, residual, stores: list[str]) -> dict:
+    """What a round's result depends on (JSON-comparable): a summary with other inputs is not read back."""
+    keys = ("task", "policy", "corrections", "profile", "threshold", "n_points", "regions", "residual_epochs",
+            "residual_overrides", "eval_episodes", "eval_max_steps", "human", "human_from", "residual_seeds")
+    inputs = {k: getattr(cfg, k) for k in keys} | {"rollout_residual": residual, "previous_stores": list(stores)}
+    inputs["human"] = asdict(cfg.human)
+    return json.loads(json.dumps(inputs, default=str))
+
+
+def _finished_round(cfg: RoundConfig, r: int, residual, stores: list[str]) -> dict | None:
     """Round ``r``'s summary when it was already run to its evaluation with the same inputs, else None."""
     path = round_dir(cfg.out, r) / f"round_{residual_tag(cfg.regions, cfg.n_points, cfg.human_from)}.json"
     if not path.exists():
         return None
     summary = json.loads(path.read_text())
-    trained = summary.get("residual")
-    same = (summary.get("rollout_residual") == residual and summary.get("residual_data", [])[:-1] == list(stores)
-            and len(summary.get("eval", {}).get("seeds", [])) == cfg.eval_episodes
-            and (1 if isinstance(trained, str) else len(trained or [])) == cfg.residual_seeds)
-    return summary if same else None
+    return summary if summary.get("inputs") == _round_inputs(cfg, residual, stores) else None
 
 
 def _one_round(cfg: RoundConfig, r: int, residual: str | None, stores: list[str], console=None) -> dict:
@@ -512,7 +517,8 @@ def _one_round(cfg: RoundConfig, r: int, residual: str | None, stores: list[str]
     summary = {"task": cfg.task, "round": r, "policy": cfg.policy, "rollout_residual": residual,
                "residual": res_ckpt, "residual_store": str(res_store), "residual_data": data,
                "n_points": cfg.n_points, "regions": list(cfg.regions), "success_rate": ev.rate, "ci95": list(ev.ci95),
-               "interventions": rollout_stats(corr_path), "eval": ev.to_json(), "stage_seconds": times}
+               "interventions": rollout_stats(corr_path), "eval": ev.to_json(), "stage_seconds": times,
+               "inputs": _round_inputs(cfg, residual, stores)}
     (out / f"round_{tag}.json").write_text(json.dumps(summary, indent=1))
     lo, hi = ev.ci95
     console.print(f"TER-DAgger {cfg.task} round {r}: base + residual success {100 * ev.rate:.0f} % "
