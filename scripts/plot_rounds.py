@@ -30,6 +30,7 @@ RUNS = [
     ("usb", 3, "ensemble r2-3 s0-1", "usb_ter_dagger_ensemble_rounds23_seeds01_eval.json"),
     ("usb", 4, "seed 0", "usb_ter_dagger_round4.json"),
     ("usb", 4, "seed 1", "usb_ter_dagger_round4_seed1_eval.json"),
+    ("usb", 4, "ensemble r4 s0-1", "usb_ter_dagger_round4_ensemble_seeds01_eval.json"),
     ("two_pin", 1, "seed 0", "../summary.json"),
     ("two_pin", 1, "seed 1", "two_pin_residual_seed1_eval.json"),
     ("two_pin", 1, "seed 2", "two_pin_residual_seed2_eval.json"),
@@ -60,7 +61,7 @@ def _rate(path: Path, task: str) -> tuple[float, float, float] | None:
 def main() -> None:
     exp, out = Path(sys.argv[1]), Path(sys.argv[2])
     tasks = sorted({t for t, *_ in RUNS}, reverse=True)
-    fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 4), sharey=True)
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 5), sharey=True)
     plotted = []
     for ax, task in zip(axes, tasks):
         n_ens: dict[int, int] = {}
@@ -79,7 +80,7 @@ def main() -> None:
         ax.axhline(100 * PAPER[task], color="k", ls="--", lw=1, label="paper (one round)")
         ax.set(title=task, xlabel="DAgger round", xticks=sorted({r for t, r, *_ in RUNS if t == task}))
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="upper left")
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=3)
     axes[0].set_ylabel("success over 50 trials [%] (95 % Wilson)")
     fig.tight_layout()
     fig.savefig(out, dpi=110)
