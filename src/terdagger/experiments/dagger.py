@@ -458,15 +458,20 @@ def run_round(cfg: RoundConfig, console=None) -> dict:
 def _round_inputs(cfg: RoundConfig, residual, stores: list[str]) -> dict:
     """What a round's result depends on (JSON-comparable): a summary with other inputs is not read back."""
     keys = ("task", "policy", "corrections", "profile", "threshold", "n_points", "regions", "residual_epochs",
-            "residual_overrides", "eval_episodes", "eval_max_steps", "human", "human_from", "residual_seeds")
-    inputs = {k: getattr(cfg, k) for k in keys} | {"rollout_residual": residual, "previous_stores": list(stores)}
-    inputs["human"] = asdict(cfg.human)
+            "residual_overrides", "eval_episodes", "eval_max_steps", "human_from", "residual_seeds")
+    inputs = {k: getattr(cfg, k) for k in keys} | {"human": asdict(cfg.human), "rollout_residual": residual,
+                                                    "previous_stores": list(stores)}
     return json.loads(json.dumps(inputs, default=str))
+
+
+def _summary_path(cfg: RoundConfig, r: int) -> Path:
+    """Round ``r``'s ``round_<tag>.json``."""
+    return round_dir(cfg.out, r) / f"round_{residual_tag(cfg.regions, cfg.n_points, cfg.human_from)}.json"
 
 
 def _finished_round(cfg: RoundConfig, r: int, residual, stores: list[str]) -> dict | None:
     """Round ``r``'s summary when it was already run to its evaluation with the same inputs, else None."""
-    path = round_dir(cfg.out, r) / f"round_{residual_tag(cfg.regions, cfg.n_points, cfg.human_from)}.json"
+    path = _summary_path(cfg, r)
     if not path.exists():
         return None
     summary = json.loads(path.read_text())
@@ -519,7 +524,7 @@ def _one_round(cfg: RoundConfig, r: int, residual: str | None, stores: list[str]
                "n_points": cfg.n_points, "regions": list(cfg.regions), "success_rate": ev.rate, "ci95": list(ev.ci95),
                "interventions": rollout_stats(corr_path), "eval": ev.to_json(), "stage_seconds": times,
                "inputs": _round_inputs(cfg, residual, stores)}
-    (out / f"round_{tag}.json").write_text(json.dumps(summary, indent=1))
+    _summary_path(cfg, r).write_text(json.dumps(summary, indent=1))
     lo, hi = ev.ci95
     console.print(f"TER-DAgger {cfg.task} round {r}: base + residual success {100 * ev.rate:.0f} % "
                   f"[{100 * lo:.0f}, {100 * hi:.0f}] over {cfg.eval_episodes} trials; interventions "

@@ -69,7 +69,11 @@ class ResidualModel(nn.Module):
 
     def predict(self, images: torch.Tensor, ee_pose: torch.Tensor, base_action: torch.Tensor) -> torch.Tensor:
         """Unbounded residual ``[dp m, dr rad]`` ``(B, 6)`` relative to ``base_action`` (whatever the anchor)."""
-        out = self.normalizer.unnormalize_residual(self.forward_normalized(images, ee_pose, base_action))
+        return self._residual(self.forward_normalized(images, ee_pose, base_action), ee_pose, base_action)
+
+    def _residual(self, head_out: torch.Tensor, ee_pose: torch.Tensor, base_action: torch.Tensor) -> torch.Tensor:
+        """The head's normalised output ``(B, 6)`` -> the residual relative to ``base_action`` [m, rad]."""
+        out = self.normalizer.unnormalize_residual(head_out)
         return unanchor_residual(out, ee_pose, base_action, self.config.position_anchor)
 
     def predict_with_aux_offset(self, images: torch.Tensor, ee_pose: torch.Tensor,
@@ -77,8 +81,7 @@ class ResidualModel(nn.Module):
         """:meth:`predict` ``(B, 6)`` and, from the same encoding, the auxiliary head's lateral offset
         ``p^h_end,xy - A_hat_xy`` ``(B, 2)`` [m] (None without an auxiliary head)."""
         cls = self._encode(images, ee_pose, base_action)  # (B, D)
-        residual = unanchor_residual(self.normalizer.unnormalize_residual(self.head(cls)), ee_pose, base_action,
-                                     self.config.position_anchor)
+        residual = self._residual(self.head(cls), ee_pose, base_action)
         if self.aux_head is None:
             return residual, None
         return residual, self.aux_head(cls) * self.normalizer.residual_scale[:2]
@@ -110,22 +113,23 @@ def anchor_residual(residual, ee_pose, base_action, anchor: str):
     "base": unchanged. "current": ``dp' = A_hat_p + dp - x_t,p`` (the commanded position from the current
     one; ``dr`` unchanged). Torch tensors or numpy arrays; the inverse is :func:`unanchor_residual`.
     """
-    if anchor == "base":
-        return residual
-    if anchor != "current":
-        raise ValueError(f"unknown position anchor {anchor!r}")
-    shift = base_action[..., :3] - ee_pose[..., :3]  # A_hat_p - x_t,p
-    return _shift_position(residual, shift)
+    shift = _anchor_shift(ee_pose, base_action, anchor)
+    return residual if shift is None else _shift_position(residual, shift)
 
 
 def unanchor_residual(residual, ee_pose, base_action, anchor: str):
     """The head's output for ``anchor`` -> a residual relative to ``base_action`` (``dp = x_t,p + dp' - A_hat_p``)."""
+    shift = _anchor_shift(ee_pose, base_action, anchor)
+    return residual if shift is None else _shift_position(residual, -shift)
+
+
+def _anchor_shift(ee_pose, base_action, anchor: str):
+    """``A_hat_p - x_t,p`` ``(..., 3)`` for "current", None for "base" (the paper's: nothing to shift)."""
     if anchor == "base":
-        return residual
+        return None
     if anchor != "current":
         raise ValueError(f"unknown position anchor {anchor!r}")
-    shift = ee_pose[..., :3] - base_action[..., :3]  # x_t,p - A_hat_p
-    return _shift_position(residual, shift)
+    return base_action[..., :3] - ee_pose[..., :3]
 
 
 def _shift_position(residual, shift):
