@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from terdagger.data import EpisodeStore
-from terdagger.experiments.dagger import RoundConfig
+from terdagger.experiments.dagger import RoundConfig, continue_rounds
 
 CLI = [sys.executable, "-m", "terdagger.cli"]
 TINY = ["--set", "image_hw=48,64", "--set", "cnn_channels=8,8,8", "--set", "d_model=32", "--set", "n_heads=2",
@@ -91,6 +91,26 @@ def _check_rounds_on_a_finished_round1(ckpt, summary, tmp_path):
         RoundConfig("usb", str(ckpt), str(other), round1=(summary["residual"], summary["residual_store"]))
     with pytest.raises(FileNotFoundError, match="round 1 artifact"):
         RoundConfig("usb", str(ckpt), str(other), rounds=2, round1=(str(tmp_path / "no.pt"), summary["residual_store"]))
+    _check_continue_after_round2(ckpt, s2, other)
+
+
+def _check_continue_after_round2(ckpt, s2, out):
+    """continue_rounds puts round 3 after a round 2 finished by another config (there two residuals, here one):
+    it rolls out the mean of round 2's residuals and trains on rounds 1-3's samples; a second call reads it back."""
+    overrides = dict(kv.split("=", 1) for kv in TINY[1::2])
+    cfg = RoundConfig("usb", str(ckpt), str(out), 1, threshold=-1.0, residual_epochs=1, residual_overrides=overrides,
+                      eval_episodes=1, eval_max_steps=15, rounds=3)
+    s3 = continue_rounds(cfg, 3, s2["residual"], s2["residual_data"])
+    assert [h["round"] for h in s3["rounds"]] == [3]
+    assert EpisodeStore.open(out / "round_3" / "corrections.zarr").meta["residual"] == s2["residual"]
+    assert s3["rollout_residual"] == s2["residual"] and isinstance(s3["residual"], str)
+    assert s3["residual_data"] == [*s2["residual_data"], s3["residual_store"]]
+    s3_path = next((out / "round_3").glob("round_*.json"))
+    before = s3_path.stat().st_mtime_ns
+    assert continue_rounds(cfg, 3, s2["residual"], s2["residual_data"])["success_rate"] == s3["success_rate"]
+    assert s3_path.stat().st_mtime_ns == before
+    with pytest.raises(ValueError, match="first round"):
+        continue_rounds(cfg, 4, s2["residual"], s2["residual_data"])
 
 
 def _check_human_from(corr, res_store, tmp_path):

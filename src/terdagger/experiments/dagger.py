@@ -439,12 +439,20 @@ def round_dir(out: str | Path, r: int) -> Path:
 def run_round(cfg: RoundConfig, console=None) -> dict:
     """Run (or resume) every round of ``cfg``; each writes ``round_<tag>.json`` in its folder. Returns the
     last round's summary, with ``rounds`` listing every round's success rate."""
-    residual, stores, history, summary = None, [], [], {}
-    first = 1
+    residual, stores, first = None, [], 1
     if cfg.round1 is not None:
         residual, store = cfg.round1
-        stores.append(store)
-        first = 2
+        stores, first = [store], 2
+    return continue_rounds(cfg, first, residual, stores, console)
+
+
+def continue_rounds(cfg: RoundConfig, first: int, residual, stores: list[str], console=None) -> dict:
+    """Rounds ``first..cfg.rounds`` after rounds finished elsewhere: round ``first`` rolls out ``residual`` (a
+    checkpoint, a list of them for their mean, or None for the base alone) and trains on ``stores`` (the residual
+    stores of the earlier rounds) plus its own. Rounds already evaluated with the same inputs are read back."""
+    if not 1 <= first <= cfg.rounds:
+        raise ValueError(f"first round must be in 1..{cfg.rounds}, got {first}")
+    stores, history, summary = list(stores), [], {}
     for r in range(first, cfg.rounds + 1):
         summary = _finished_round(cfg, r, residual, stores) or _one_round(cfg, r, residual, stores, console)
         residual = summary["residual"]
