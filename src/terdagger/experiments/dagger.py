@@ -486,7 +486,8 @@ def _finished_round(cfg: RoundConfig, r: int, residual, stores: list[str]) -> di
     return summary if summary.get("inputs") == _round_inputs(cfg, residual, stores) else None
 
 
-def _one_round(cfg: RoundConfig, r: int, residual: str | None, stores: list[str], console=None) -> dict:
+def _one_round(cfg: RoundConfig, r: int, residual: str | list[str] | None, stores: list[str],
+               console=None) -> dict:
     import time
 
     from rich.console import Console
