@@ -176,6 +176,20 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     run(*args)
     again = json.loads((tmp_path / "res" / "cpu" / "summary.json").read_text())
     assert again["stage_seconds"] == t and again["complete"]
+    # --methods Retrain reruns that baseline alone: its stages again, every other stage left as the ledger has it
+    ledger_path = tmp_path / "work" / "cpu" / "stages.json"
+    full_ledger = ledger_path.read_text()
+    ledger = json.loads(full_ledger)
+    for name in ("usb/retrain/train", "usb/eval/Retrain", "usb/eval/Finetune"):
+        del ledger[name]
+    ledger_path.write_text(json.dumps(ledger))
+    run(*args, "--methods", "Retrain")
+    rerun = json.loads((tmp_path / "res" / "cpu" / "summary.json").read_text())
+    assert {k: v for k, v in rerun["stage_seconds"].items() if k != "usb/retrain/train" and k != "usb/eval/Retrain"} \
+        == {k: v for k, v in t.items() if k not in ("usb/retrain/train", "usb/eval/Retrain", "usb/eval/Finetune")}
+    assert {"usb/retrain/train", "usb/eval/Retrain"} <= set(rerun["stage_seconds"])
+    assert 0.0 <= rerun["table1"]["usb"]["Retrain"] <= 1.0 and rerun["table1"]["usb"]["Finetune"] is None
+    ledger_path.write_text(full_ledger)  # back to the first run's, for the report-only checks below
     # --report-only runs nothing: the same tables from the ledger; on an empty work folder, every cell unfinished
     run(*args, "--report-only")
     assert json.loads((tmp_path / "res" / "cpu" / "summary.json").read_text())["table1"] == summary["table1"]

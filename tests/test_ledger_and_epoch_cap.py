@@ -85,6 +85,9 @@ def test_parts_split_the_stages_between_two_processes():
     assert not any(_is_ablation_stage(n) for n in main)
     with pytest.raises(ValueError, match="part"):
         ReproduceConfig(part="half")
+    with pytest.raises(ValueError, match="unknown method.*'DAgger'.*valid: Base, ACT"):
+        ReproduceConfig(methods=("Retrain", "DAgger"))
+    assert ReproduceConfig(methods=("Retrain", "HG-DAgger (aggregated)")).methods == ("Retrain", "HG-DAgger (aggregated)")
 
 
 def test_a_stage_finished_by_another_process_meanwhile_is_not_rerun(tmp_path):

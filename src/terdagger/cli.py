@@ -117,7 +117,8 @@ def _cmd_reproduce(args) -> int:
                               args.corrections, args.trials, args.detect_episodes, tuple(args.ablation_tasks),
                               workers=args.workers, backend=args.backend, image_hw=args.image_size, epochs=epochs,
                               overrides=overrides, max_steps=args.max_steps, videos=not args.no_videos,
-                              report_only=args.report_only, part=args.part))
+                              report_only=args.report_only, part=args.part,
+                              methods=tuple(args.methods) if args.methods else None))
     return 0
 
 
@@ -270,6 +271,10 @@ def build_parser(full_train: bool = True) -> argparse.ArgumentParser:
     rp.add_argument("--part", choices=["all", "main", "ablations"], default="all",
                     help="all stages (default); main: all but the Table 5 / 6 residuals; ablations: only those "
                          "(needs main's corrections): two processes, one per part, use two cores on one task")
+    rp.add_argument("--methods", nargs="+", default=None, metavar="METHOD",
+                    help="run only these methods' stages (and the shared ones they need); read every other cell "
+                         "from the ledger, e.g. --methods Retrain to rerun one baseline. Names: Base, ACT, FILIC, "
+                         "HG-DAgger, Retrain, Finetune, TER-DAgger, 'HG-DAgger (aggregated)'. No Table 5 / 6 variant runs")
     rp.add_argument("--report-only", action="store_true",
                     help="run nothing: write the report from the stages finished so far (e.g. while a run goes on)")
     rp.set_defaults(func=_cmd_reproduce)

@@ -79,13 +79,21 @@ class ReproduceConfig:
     threads: int = 1  # torch threads for training (on a shared 2-core CPU one thread is faster than two)
     report_only: bool = False  # run no stage; report the finished ones
     part: str = "all"  # "main": all but the Table 5 / 6 residuals; "ablations": only those (see PARTS)
+    # run only these methods' stages (and the shared ones they need: demonstrations, base policy, detector,
+    # corrections); every other cell is read from the ledger as it stands. None: every method. E.g. ("Retrain",)
+    # reruns one baseline without touching the rest. The Table 5 / 6 variants run only when this is None.
+    methods: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.part not in PARTS:
             raise ValueError(f"unknown part {self.part!r}; valid: {', '.join(PARTS)}")
+        unknown = sorted(set(self.methods or ()) - set(RUNNABLE))
+        if unknown:
+            raise ValueError(f"unknown method(s) {', '.join(map(repr, unknown))}; valid: {', '.join(RUNNABLE)}")
 
 
 PARTS = ("all", "main", "ablations")
+RUNNABLE = ("Base", *METHODS, *SUPPLEMENTARY)  # what ReproduceConfig.methods may name
 
 
 def _is_ablation_stage(name: str) -> bool:
@@ -210,6 +218,9 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
     ep = cfg.epochs
     ov = cfg.overrides
 
+    def wanted(*methods) -> bool:
+        return cfg.methods is None or any(m in cfg.methods for m in methods)
+
     def stage(name, fn, elsewhere=False):
         mine = {"all": True, "main": not _is_ablation_stage(name), "ablations": _is_ablation_stage(name)}[cfg.part]
         if cfg.report_only or not mine or elsewhere:  # another process's stage: what the ledger on disk says (None if not done)
@@ -238,7 +249,8 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
 
         def evaluated(method, policy, residual=None):
             runs[method] = (policy, residual)
-            evals[method] = stage(f"{task}/eval/{method}", lambda: evaluate(task, policy, residual))
+            evals[method] = stage(f"{task}/eval/{method}", lambda: evaluate(task, policy, residual),
+                                  elsewhere=not wanted(method))
 
         # the base policy, the detector and TER-DAgger: the paper's headline first
         demos = stage(f"{task}/demos", lambda: str(collect(task, cfg.demos, T / "demos.zarr", "base", hw).path))
@@ -255,35 +267,42 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
         corr = stage(f"{task}/ter/corrections", lambda: str(collect_corrections(CollectConfig(
             task, ckpt["base"], str(T / "ter" / "corrections.zarr"), cfg.corrections, "force", threshold)).path))
 
-        def residual(regions, n):
+        def residual(regions, n, elsewhere=False):
             tag = residual_tag(regions, n)
             store = stage(f"{task}/ter/data/{tag}", lambda: str(
-                build_residual_store(corr, T / "ter" / f"residual_{tag}.zarr", n, regions).path))
-            return stage(f"{task}/ter/train/{tag}", lambda: train("residual", [store], T / "ter" / tag))
+                build_residual_store(corr, T / "ter" / f"residual_{tag}.zarr", n, regions).path), elsewhere)
+            return stage(f"{task}/ter/train/{tag}", lambda: train("residual", [store], T / "ter" / tag), elsewhere)
 
-        full = residual(FULL, 20)
+        full = residual(FULL, 20, elsewhere=not wanted("TER-DAgger"))
         evaluated("Base", ckpt["base"])
         evaluated("TER-DAgger", ckpt["base"], full)
         # the baselines trained on the 100 demonstrations
         for kind, method in (("act", "ACT"), ("filic", "FILIC")):
-            ckpt[kind] = stage(f"{task}/train/{kind}", lambda k=kind: train(k, [demos], T / k))
+            ckpt[kind] = stage(f"{task}/train/{kind}", lambda k=kind: train(k, [demos], T / k), not wanted(method))
             evaluated(method, ckpt[kind])
         # the baselines that use the 50 corrections: X_correct (Finetune, Retrain) and oracle takeovers (HG-DAgger)
-        corrected = stage(f"{task}/xcorrect/data", lambda: str(build_corrected_store(corr, T / "xcorrect.zarr", 20).path))
+        corrected = stage(f"{task}/xcorrect/data", lambda: str(build_corrected_store(corr, T / "xcorrect.zarr", 20).path),
+                          not wanted("Finetune", "Retrain"))
         evaluated("Finetune", stage(f"{task}/finetune/train", lambda: train("base", [corrected], T / "finetune",
-                                                                          init=ckpt["base"], finetune=True)))
+                                                                          init=ckpt["base"], finetune=True),
+                                    not wanted("Finetune")))
         hg_corr = stage(f"{task}/hg/corrections", lambda: str(collect_corrections(CollectConfig(
-            task, ckpt["base"], str(T / "hg" / "corrections.zarr"), cfg.corrections, "oracle")).path))
-        takeover = stage(f"{task}/hg/data", lambda: str(build_takeover_store(hg_corr, T / "hg" / "takeover.zarr").path))
+            task, ckpt["base"], str(T / "hg" / "corrections.zarr"), cfg.corrections, "oracle")).path),
+                        not wanted("HG-DAgger", HG_AGGREGATED))
+        takeover = stage(f"{task}/hg/data", lambda: str(build_takeover_store(hg_corr, T / "hg" / "takeover.zarr").path),
+                         not wanted("HG-DAgger", HG_AGGREGATED))
         evaluated("HG-DAgger", stage(f"{task}/hg/train", lambda: train("base", [takeover], T / "hg" / "base",
-                                                                     init=ckpt["base"], finetune=True)))
-        evaluated("Retrain", stage(f"{task}/retrain/train", lambda: train("base", [demos, corrected], T / "retrain")))
+                                                                     init=ckpt["base"], finetune=True),
+                                     not wanted("HG-DAgger")))
+        evaluated("Retrain", stage(f"{task}/retrain/train", lambda: train("base", [demos, corrected], T / "retrain"),
+                                   not wanted("Retrain")))
         # supplementary: HG-DAgger as Kelly et al. aggregate, the takeovers added to the 100 demonstrations (the
         # row above fine-tunes on the takeovers alone, as the paper describes it)
         evaluated(HG_AGGREGATED, stage(f"{task}/hg/train_aggregated", lambda: train(
-            "base", [demos, takeover], T / "hg" / "aggregated", init=ckpt["base"], finetune=True)))
+            "base", [demos, takeover], T / "hg" / "aggregated", init=ckpt["base"], finetune=True),
+            not wanted(HG_AGGREGATED)))
         # Tables 5 and 6: the residual from every region subset, and from other n_points
-        if task in cfg.ablation_tasks and cfg.part == "ablations" and corr is None:
+        if task in cfg.ablation_tasks and cfg.part == "ablations" and corr is None and cfg.methods is None:
             raise ValueError(f"{task}: the ablation residuals need the TER-DAgger corrections, which are not done "
                                f"yet: run the main part (--part main) until the stage {task}/ter/corrections is finished")
         if task in cfg.ablation_tasks:
@@ -291,10 +310,10 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
             variants += [(FULL, n) for n in cfg.n_points if n != 20]
             for regions, n in variants:
                 method = f"TER[{_subset_tag(regions)},N={n}]"
-                with Claim(work / "claims", f"{task}-{residual_tag(regions, n)}",
-                           enabled=not cfg.report_only and cfg.part != "main") as claim:  # main only reads
-                    if claim.held:
-                        evaluated(method, ckpt["base"], residual(regions, n))
+                with Claim(work / "claims", f"{task}-{residual_tag(regions, n)}",  # main (or --methods) only reads
+                           enabled=not cfg.report_only and cfg.part != "main" and cfg.methods is None) as claim:
+                    if claim.held:  # with --methods the variants only read the ledger (wanted() is False)
+                        evaluated(method, ckpt["base"], residual(regions, n, elsewhere=cfg.methods is not None))
                     else:  # a second ablations process works on this one: take what it has finished
                         console.log(f"{method}: another process is on it, skipping", markup=False)
                         evals[method] = stage(f"{task}/eval/{method}", None, elsewhere=True)
@@ -318,7 +337,7 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
         summary.setdefault("ci95", {})[task] = {m: e["ci95"] for m, e in evals.items() if e is not None}
         summary.setdefault("seeds", {})[task] = {m: [e["seeds"][0], e["seeds"][-1]] for m, e in evals.items()
                                                  if e is not None}
-        if cfg.videos and all(evals.get(m) is not None for m in METHODS):
+        if cfg.videos and all(evals.get(m) is not None for m in METHODS) and cfg.methods is None:
             stage(f"{task}/videos", lambda: _videos(task, runs, evals, res_dir / "videos", cfg.max_steps))
     summary["stage_seconds"] = ledger.seconds()
     summary["training_seconds"] = _training_seconds(ledger.data)
