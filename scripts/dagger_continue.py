@@ -15,8 +15,7 @@ from pathlib import Path
 
 import torch
 
-from terdagger.editing import REGIONS
-from terdagger.experiments.dagger import RoundConfig, continue_rounds, residual_tag
+from terdagger.experiments.dagger import RoundConfig, continue_rounds, summary_name
 
 
 def main() -> None:
@@ -28,7 +27,7 @@ def main() -> None:
                     help="roll the next round out with the mean of ROUND_DIR's residual and its residual_seed*")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    path = args.round_dir / f"round_{residual_tag(REGIONS, 20)}.json"
+    path = args.round_dir / summary_name()
     if not path.exists():
         raise SystemExit(f"{args.round_dir} holds no finished round ({path.name} missing)")
     done = json.loads(path.read_text())

@@ -472,9 +472,14 @@ def _round_inputs(cfg: RoundConfig, residual, stores: list[str]) -> dict:
     return json.loads(json.dumps(inputs, default=str))
 
 
+def summary_name(regions=REGIONS, n_points: int = 20, human_from: str = DEFAULT_HUMAN_FROM) -> str:
+    """The file name of a round's summary in its folder, ``round_<tag>.json`` (the defaults: the paper's variant)."""
+    return f"round_{residual_tag(regions, n_points, human_from)}.json"
+
+
 def _summary_path(cfg: RoundConfig, r: int) -> Path:
-    """Round ``r``'s ``round_<tag>.json``."""
-    return round_dir(cfg.out, r) / f"round_{residual_tag(cfg.regions, cfg.n_points, cfg.human_from)}.json"
+    """Round ``r``'s summary."""
+    return round_dir(cfg.out, r) / summary_name(cfg.regions, cfg.n_points, cfg.human_from)
 
 
 def _finished_round(cfg: RoundConfig, r: int, residual, stores: list[str]) -> dict | None:
