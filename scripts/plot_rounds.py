@@ -35,6 +35,9 @@ RUNS = [
     ("usb", 5, "seed 1", "usb_ter_dagger_round5_seed1_eval.json"),
     ("usb", 5, "ensemble r5 s0-1 (rolled out by r4 s0-1)", "usb_ter_dagger_round5.json"),
     ("usb", 5, "ensemble r4-5 s0-1", "usb_ter_dagger_ensemble_rounds45_seeds01_eval.json"),
+    ("usb", 6, "seed 0", "usb_ter_dagger_round6_seed0_eval.json"),
+    ("usb", 6, "seed 1", "usb_ter_dagger_round6_seed1_eval.json"),
+    ("usb", 6, "ensemble r6 s0-1 (rolled out by r5 s0-1)", "usb_ter_dagger_round6.json"),
     ("two_pin", 1, "seed 0", "../summary.json"),
     ("two_pin", 1, "seed 1", "two_pin_residual_seed1_eval.json"),
     ("two_pin", 1, "seed 2", "two_pin_residual_seed2_eval.json"),
@@ -51,6 +54,9 @@ RUNS = [
     ("two_pin", 5, "seed 0", "two_pin_ter_dagger_round5_seed0_eval.json"),
     ("two_pin", 5, "seed 1", "two_pin_ter_dagger_round5_seed1_eval.json"),
     ("two_pin", 5, "ensemble r5 s0-1 (rolled out by r4 s0-1)", "two_pin_ter_dagger_round5.json"),
+    ("two_pin", 6, "seed 0", "two_pin_ter_dagger_round6_seed0_eval.json"),
+    ("two_pin", 6, "seed 1", "two_pin_ter_dagger_round6_seed1_eval.json"),
+    ("two_pin", 6, "ensemble r6 s0-1 (rolled out by r5 s0-1)", "two_pin_ter_dagger_round6.json"),
 ]
 PAPER = {"usb": 0.90, "two_pin": 0.96}  # TER-DAgger, Table 1 (simulation)
 
