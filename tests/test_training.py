@@ -413,3 +413,64 @@ def test_a_current_anchored_residual_learns_the_same_commanded_pose_from_the_cur
         assert float(model.compute_loss(batch)["loss"]) > 1e-3
     with pytest.raises(PolicyConfigError, match="position_anchor"):
         dataclasses.replace(cfg.policy, position_anchor="world")
+
+
+def test_gate_loss_is_the_binary_cross_entropy_of_the_non_transition_rows():
+    """Against the cross entropy written out by hand: pre rows want g = 0, human / post rows g = 1, transition
+    rows are left out (their labels blend the two)."""
+    from terdagger.policies.residual import gate_loss
+
+    logit = torch.tensor([-2.0, 0.3, 1.5, 0.7, -0.4, 3.0], dtype=torch.float64)
+    region = torch.tensor([0, 1, 2, 3, 0, 1])
+    g = 1.0 / (1.0 + np.exp(-logit.numpy()))
+    rows, targets = [0, 2, 3, 4], [0.0, 1.0, 1.0, 0.0]
+    by_hand = -np.mean([t * np.log(g[i]) + (1 - t) * np.log(1 - g[i]) for i, t in zip(rows, targets)])
+    assert float(gate_loss(logit, region)) == pytest.approx(by_hand, rel=1e-12)
+    only_transition = gate_loss(logit[[1, 5]], region[[1, 5]])
+    assert float(only_transition) == 0.0 and only_transition.requires_grad is False
+
+
+def test_a_gated_offset_residual_adds_the_gated_auxiliary_offset_to_the_lateral_position(data, tmp_path):
+    """gated_offset: dp_xy = head_xy + sigmoid(gate) * aux_xy, the rest from the head; checked against the
+    model's own heads (and the gate's two limits); the loss adds the weighted gate cross entropy."""
+    from terdagger.policies.checkpoint import build_model
+    from terdagger.policies.residual import gate_loss
+
+    phases = [[0] * 4 + [1] + [2] * 6 + [3] * 3, [0] * 3 + [2] * 4 + [3] * 2]
+    store = _region_store(tmp_path / "gated.zarr", phases)
+    cfg = tiny_train_config("residual", [str(tmp_path / "gated.zarr")], tmp_path / "run", epochs=2, val_frac=0.0)
+    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, aux_offset_weight=0.5, gated_offset=True))
+    fresh = build_model(cfg.policy)
+    ds = ResidualDataset([store], all_episodes([store]), ("front", "wrist"), HW, aux_offset=True, region=True)
+    batch = {k: torch.stack([ds[(0, s)][k] for s in range(len(phases[0]))])
+             for k in ("images", "ee_pose", "base_action", "residual", "aux_offset", "region")}
+    inputs = (batch["images"], batch["ee_pose"], batch["base_action"])
+    with torch.no_grad():  # the head starts at zero, the aux head does not: the gate's half of aux_xy at g = 0.5
+        assert not fresh.predict(*inputs)[:, 2:].any()
+    pol = load_policy(train(cfg))
+    model = pol.model
+    model.eval()
+    assert model.gate_head is not None and model.gate_head.weight.abs().sum() > 0
+    scale = model.normalizer.residual_scale
+    with torch.no_grad():
+        cls = model._encode(*inputs)
+        head, aux, g = model.head(cls), model.aux_head(cls), torch.sigmoid(model.gate_head(cls))
+        res, off = model.predict_with_aux_offset(*inputs)
+        torch.testing.assert_close(res[:, :2], (head[:, :2] + g * aux) * scale[:2])
+        torch.testing.assert_close(res[:, 2:], head[:, 2:] * scale[2:])
+        torch.testing.assert_close(off, aux * scale[:2])
+        torch.testing.assert_close(res, model.predict(*inputs))
+        for bias, gate in ((40.0, 1.0), (-40.0, 0.0)):  # the gate's limits: the full offset, none of it
+            model.gate_head.bias.fill_(bias)
+            torch.testing.assert_close(model.predict(*inputs)[:, :2], (head[:, :2] + gate * aux) * scale[:2])
+        out = model.compute_loss(batch)
+        torch.testing.assert_close(out["loss"], out["residual_l1"] + 0.5 * (out["aux_offset_l1"] + out["gate_bce"]))
+        torch.testing.assert_close(out["gate_bce"], gate_loss(model.gate_head(cls)[:, 0], batch["region"]))
+    with pytest.raises(KeyError, match="region"):
+        model.compute_loss({k: v for k, v in batch.items() if k != "region"})
+    with pytest.raises(PolicyConfigError, match="aux_offset_weight"):
+        dataclasses.replace(cfg.policy, aux_offset_weight=0.0)
+    with pytest.raises(PolicyConfigError, match="position_anchor"):
+        dataclasses.replace(cfg.policy, position_anchor="current")
+    with pytest.raises(PolicyConfigError, match="gated_offset"):
+        dataclasses.replace(cfg.policy, gated_offset=1)

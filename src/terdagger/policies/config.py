@@ -188,9 +188,22 @@ class ResidualConfig:
     # image-visible error then only slows the convergence onto the socket, where relative to A_hat an
     # under-fitted hold term (x_t - A_hat, fitted 0.4-0.6 instead of 1) shrinks the fixed point itself.
     position_anchor: str = "base"
+    # Not in the paper (False = the paper's head): the lateral position of the residual adds a gated offset,
+    # dp_xy = head_xy + g * aux_xy with g = sigmoid(Linear(CLS)) in [0, 1] and aux the auxiliary head's socket
+    # offset p^h_end,xy - A_hat_xy. The labels are 0 above the approach height (pre) and the socket offset
+    # below it (human, post): a product that one linear read-out cannot form (measured: the auxiliary head fits
+    # the offset to R^2 0.96 while the residual head reading the same features fits the post labels to 0.14).
+    # g is supervised by the region (pre 0, human and post 1, transition unsupervised) with a binary cross
+    # entropy weighted like the auxiliary loss; needs aux_offset_weight > 0.
+    gated_offset: bool = False
 
     def __post_init__(self) -> None:
         _check_common_vision(self)
+        _check(isinstance(self.gated_offset, bool), f"gated_offset must be a bool, got {self.gated_offset!r}")
+        _check(not self.gated_offset or self.aux_offset_weight > 0,
+               "gated_offset=True gates the auxiliary head's offset: it needs aux_offset_weight > 0")
+        _check(not self.gated_offset or self.position_anchor == "base",
+               "gated_offset=True adds an offset relative to A_hat: it needs position_anchor='base'")
         _check_positive_int("n_layers", self.n_layers)
         _check(self.position_anchor in POSITION_ANCHORS,
                f"position_anchor must be one of {POSITION_ANCHORS}, got {self.position_anchor!r}")

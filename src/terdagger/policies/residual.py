@@ -8,7 +8,11 @@
 The output layer is zero-initialised, so an untrained residual returns exactly ``dA = 0``.
 With ``aux_offset_weight > 0`` (not in the paper) a second head on the same ``out[:, 0]`` predicts the
 lateral offset ``p^h_end,xy - A_hat_xy`` of the correction's end pose, scaled like ``dp_xy``; its L1 loss,
-times the weight, is added to the residual's. The executed residual never reads it.
+times the weight, is added to the residual's. The executed residual never reads it, unless ``gated_offset`` (not in the paper):
+
+    dA_xy = head_xy + g * aux_xy,   g = sigmoid(Linear(out[:, 0]))  in [0, 1]                  # (B, 2), (B, 1)
+
+with ``g`` also supervised by the sample's region (pre 0, human / post 1; binary cross entropy).
 With ``base_action_noise_m > 0`` (not in the paper) training perturbs the base action of every non-pre
 sample, ``A_hat' = A_hat + delta``, ``dA' = dA - delta`` with ``delta ~ N(0, sigma^2 I_3)`` [m]
 (:func:`perturb_base_action`): the same commanded pose, reached from another base action.
@@ -50,6 +54,7 @@ class ResidualModel(nn.Module):
         nn.init.zeros_(out.bias)
         self.head = out if c.head_hidden == 0 else nn.Sequential(nn.Linear(d, c.head_hidden), nn.GELU(), out)
         self.aux_head = nn.Linear(d, 2) if c.aux_offset_weight > 0 else None
+        self.gate_head = nn.Linear(d, 1) if c.gated_offset else None
 
     def _encode(self, images: torch.Tensor, ee_pose: torch.Tensor, base_action: torch.Tensor) -> torch.Tensor:
         """Raw inputs ``(B, K, ...), (B, 7), (B, 7)`` -> the CLS token's output ``(B, D)``."""
@@ -65,7 +70,18 @@ class ResidualModel(nn.Module):
     def forward_normalized(self, images: torch.Tensor, ee_pose: torch.Tensor,
                            base_action: torch.Tensor) -> torch.Tensor:
         """Raw inputs ``(B, K, ...), (B, 7), (B, 7)`` -> normalised residual ``(B, 6)``."""
-        return self.head(self._encode(images, ee_pose, base_action))  # (B, 6)
+        return self._heads(self._encode(images, ee_pose, base_action))[0]  # (B, 6)
+
+    def _heads(self, cls: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """The CLS output ``(B, D)`` -> normalised residual ``(B, 6)``, auxiliary offset ``(B, 2)`` (scaled like
+        ``dp_xy``) and gate logit ``(B, 1)`` (None where the model has no such head)."""
+        out = self.head(cls)  # (B, 6)
+        aux = None if self.aux_head is None else self.aux_head(cls)  # (B, 2)
+        if self.gate_head is None:
+            return out, aux, None
+        logit = self.gate_head(cls)  # (B, 1)
+        xy = out[:, :2] + torch.sigmoid(logit) * aux  # dp_xy = head_xy + g * aux_xy (normalised alike)
+        return torch.cat([xy, out[:, 2:]], dim=1), aux, logit
 
     def predict(self, images: torch.Tensor, ee_pose: torch.Tensor, base_action: torch.Tensor) -> torch.Tensor:
         """Unbounded residual ``[dp m, dr rad]`` ``(B, 6)`` relative to ``base_action`` (whatever the anchor)."""
@@ -80,31 +96,51 @@ class ResidualModel(nn.Module):
                                 base_action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """:meth:`predict` ``(B, 6)`` and, from the same encoding, the auxiliary head's lateral offset
         ``p^h_end,xy - A_hat_xy`` ``(B, 2)`` [m] (None without an auxiliary head)."""
-        cls = self._encode(images, ee_pose, base_action)  # (B, D)
-        residual = self._residual(self.head(cls), ee_pose, base_action)
-        if self.aux_head is None:
-            return residual, None
-        return residual, self.aux_head(cls) * self.normalizer.residual_scale[:2]
+        out, aux, _ = self._heads(self._encode(images, ee_pose, base_action))
+        residual = self._residual(out, ee_pose, base_action)
+        return residual, (None if aux is None else aux * self.normalizer.residual_scale[:2])
 
     def compute_loss(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """L1 between normalised predicted and labelled residuals (+ the weighted auxiliary offset L1)."""
+        """L1 between normalised predicted and labelled residuals (+ the weighted auxiliary offset L1, and with
+        ``gated_offset`` the weighted gate cross entropy on the pre / human / post samples)."""
         if self.training and self.config.base_action_noise_m > 0:
             batch = perturb_base_action(batch, self.config.base_action_noise_m)
         cls = self._encode(batch["images"], batch["ee_pose"], batch["base_action"])  # (B, D)
-        pred = self.head(cls)  # (B, 6)
+        pred, aux, logit = self._heads(cls)  # (B, 6), (B, 2) | None, (B, 1) | None
         label = anchor_residual(batch["residual"], batch["ee_pose"], batch["base_action"], self.config.position_anchor)
         target = self.normalizer.normalize_residual(label)  # (B, 6)
         l1 = (pred - target).abs().mean()
-        if self.aux_head is None:
+        if aux is None:
             return {"loss": l1, "residual_l1": l1}
         if "aux_offset" not in batch:
             raise KeyError("aux_offset_weight > 0 needs batches with 'aux_offset' (ResidualDataset(aux_offset=True))")
         aux_target = batch["aux_offset"] / self.normalizer.residual_scale[:2]  # (B, 2), scaled like dp_xy
-        aux_l1 = (self.aux_head(cls) - aux_target).abs().mean()
-        return {"loss": l1 + self.config.aux_offset_weight * aux_l1, "residual_l1": l1, "aux_offset_l1": aux_l1}
+        aux_l1 = (aux - aux_target).abs().mean()
+        w = self.config.aux_offset_weight
+        losses = {"loss": l1 + w * aux_l1, "residual_l1": l1, "aux_offset_l1": aux_l1}
+        if logit is None:
+            return losses
+        if "region" not in batch:
+            raise KeyError("gated_offset needs batches with 'region' (ResidualDataset(region=True))")
+        gate_bce = gate_loss(logit[:, 0], batch["region"])
+        losses["loss"] = losses["loss"] + w * gate_bce
+        losses["gate_bce"] = gate_bce
+        return losses
 
 
 PRE_REGION = 0  # terdagger.editing.REGIONS.index("pre")
+TRANSITION_REGION = 1  # terdagger.editing.REGIONS.index("transition")
+
+
+def gate_loss(logit: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
+    """Mean binary cross entropy of the offset gate ``sigmoid(logit) (B,)`` against the region: 0 in pre rows
+    (keep the base action), 1 in human and post rows (the socket offset); transition rows, which blend the two,
+    are left out. 0 when a batch has no pre / human / post row."""
+    keep = region != TRANSITION_REGION  # (B,)
+    if not bool(keep.any()):
+        return logit.sum() * 0.0
+    target = (region[keep] != PRE_REGION).to(logit.dtype)
+    return nn.functional.binary_cross_entropy_with_logits(logit[keep], target)
 
 
 def anchor_residual(residual, ee_pose, base_action, anchor: str):

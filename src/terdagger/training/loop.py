@@ -69,7 +69,7 @@ def build_datasets(config: TrainConfig, sources: list[EpisodeSource]):
     if isinstance(pcfg, ResidualConfig):
         def make(eps):
             return ResidualDataset(sources, eps, pcfg.cameras, pcfg.image_hw, aux_offset=pcfg.aux_offset_weight > 0,
-                                   region=pcfg.base_action_noise_m > 0)
+                                   region=pcfg.base_action_noise_m > 0 or pcfg.gated_offset)
     else:
         def make(eps):
             return ChunkDataset(sources, eps, pcfg.cameras, pcfg.image_hw, pcfg.chunk_size)
