@@ -15,6 +15,9 @@ has moved part of the way stays misaligned. Also per seed: termination, the fina
 |e_y| and |dA_y - (hold_y + e_y)| over the steps below the height, the final height of the TCP above its aligned
 pose [mm] (negative: inserted), and the mean z of dA and of hold over the last 50 steps [mm] (a residual that
 cancels the base's downward push has dA_z ~ hold_z > 0).
+``--aux`` (a residual with an auxiliary offset head, one checkpoint): the rollouts record their images, and the
+recorded steps are replayed through the model to fit its auxiliary y output the same way (``aux_y ~ a * hold_y +
+b * e_y``; its target is hold + e) and, with ``gated_offset``, the gate's median below and above the height.
 One JSON object on stdout.
 """
 import argparse
@@ -35,14 +38,16 @@ def main() -> None:
     ap.add_argument("residual", help="residual checkpoint; several, comma-separated: their mean (an ensemble)")
     ap.add_argument("seeds", type=int, nargs="+")
     ap.add_argument("--below-mm", type=float, default=60.0, help="steps with the TCP under this height [mm]")
+    ap.add_argument("--aux", action="store_true", help="also replay the auxiliary offset head (and gate)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     residual = args.residual.split(",") if "," in args.residual else args.residual
     runner = make_runner(args.policy, residual)
     env = make_env_for(args.task, runner)
     rows, hold_all, e_all, res_all = [], [], [], []
+    replay = _Replay(residual) if args.aux else None
     for seed in args.seeds:
-        r = run_policy(env, runner, seed)
+        r = run_policy(env, runner, seed, record_images=args.aux)
         aligned = env.target_tcp_pose(0.0)  # (7,), fixed for the episode
         x, a_hat, res = (r.arrays[k][:, :3] for k in ("ee_pose", "base_action", "residual"))
         below = (x[:, 2] - aligned[2]) < 1e-3 * args.below_mm
@@ -59,6 +64,8 @@ def main() -> None:
             res_all.append(res[below, 1])
             row["median_abs_e_y_mm"] = round(1e3 * float(np.median(np.abs(e_all[-1]))), 2)
             row["median_abs_miss_y_mm"] = round(1e3 * float(np.median(np.abs(res_all[-1] - hold_all[-1] - e_all[-1]))), 2)
+        if replay is not None:
+            replay.add(r.arrays, below, hold, e)
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
     h, e, d = (np.concatenate(v) for v in (hold_all, e_all, res_all))
@@ -67,7 +74,55 @@ def main() -> None:
            "steps": int(len(d)), "fit_dA_y": {"a_hold": round(float(coef[0]), 3), "b_image_error": round(float(coef[1]), 3)},
            "std_mm": {"hold_y": round(1e3 * float(h.std()), 2), "e_y": round(1e3 * float(e.std()), 2)},
            "trials": rows}
+    if replay is not None:
+        out["aux"] = replay.summary()
     print(json.dumps(out, indent=1))
+
+
+class _Replay:
+    """The auxiliary head's lateral output (and the gate) on the recorded steps of the rollouts."""
+
+    def __init__(self, residual) -> None:
+        from terdagger.policies import load_policy
+
+        if not isinstance(residual, str):
+            raise SystemExit("--aux takes one residual checkpoint, not an ensemble")
+        self.model = load_policy(residual).model.eval()
+        if getattr(self.model, "aux_head", None) is None:
+            raise SystemExit(f"{residual} has no auxiliary offset head (trained with aux_offset_weight = 0)")
+        self.aux, self.hold, self.e, self.gate, self.below, self.raw_gap = [], [], [], [], [], []
+
+    def add(self, arrays, below, hold, e) -> None:
+        m = self.model
+        images = torch.stack([torch.from_numpy(np.ascontiguousarray(arrays[c])) for c in m.config.cameras], dim=1)
+        pose = torch.tensor(arrays["ee_pose"], dtype=torch.float32)
+        base = torch.tensor(arrays["base_action"], dtype=torch.float32)
+        with torch.inference_mode():
+            cls = torch.cat([m._encode(images[i:i + 64], pose[i:i + 64], base[i:i + 64]) for i in range(0, len(pose), 64)])
+            out, aux, logit = m._heads(cls, pose, base)
+            res = m._residual(out, pose, base).numpy()
+        scale = m.normalizer.residual_scale[:2].numpy()
+        self.aux.append((aux.numpy() * scale)[below, 1])
+        self.hold.append(hold[below, 1])
+        self.e.append(e[below, 1])
+        self.below.append(below)
+        if logit is not None:
+            self.gate.append(torch.sigmoid(logit[:, 0]).numpy())
+        recorded = arrays["residual"][:, :3]  # bounded at run time: compare where the bound did not act
+        unclipped = np.linalg.norm(res[:, :3], axis=1) < m.config.max_dp_m
+        self.raw_gap.append(np.abs(res[unclipped, :3] - recorded[unclipped]).max(initial=0.0))
+
+    def summary(self) -> dict:
+        aux, h, e = (np.concatenate(v) for v in (self.aux, self.hold, self.e))
+        coef, *_ = np.linalg.lstsq(np.stack([h, e], axis=1), aux, rcond=None)
+        out = {"fit_aux_y": {"a_hold": round(float(coef[0]), 3), "b_image_error": round(float(coef[1]), 3)},
+               "median_abs_aux_miss_y_mm": round(1e3 * float(np.median(np.abs(aux - h - e))), 2),
+               "replay_max_abs_diff_m": float(max(self.raw_gap))}  # the replay reproduces the rollout's residual
+        if self.gate:
+            g, below = np.concatenate(self.gate), np.concatenate(self.below)
+            out["gate_median"] = {"below": round(float(np.median(g[below])), 3),
+                                  "above": round(float(np.median(g[~below])), 3)}
+        return out
 
 
 if __name__ == "__main__":

@@ -474,3 +474,36 @@ def test_a_gated_offset_residual_adds_the_gated_auxiliary_offset_to_the_lateral_
         dataclasses.replace(cfg.policy, position_anchor="current")
     with pytest.raises(PolicyConfigError, match="gated_offset"):
         dataclasses.replace(cfg.policy, gated_offset=1)
+
+
+def test_a_current_anchored_auxiliary_offset_adds_the_exact_hold_to_the_images_error(data, tmp_path):
+    """aux_offset_anchor="current": the aux head's raw output is e_hat = p_end - x_t (scaled like dp_xy), the
+    offset handed on (to the gate and predict_with_aux_offset) is x_t - A_hat + e_hat, and the L1 target is the
+    same p_end - A_hat; checked against the raw head."""
+    from terdagger.policies.checkpoint import build_model
+
+    phases = [[0] * 4 + [1] + [2] * 6 + [3] * 3]
+    store = _region_store(tmp_path / "cur.zarr", phases)
+    cfg = tiny_train_config("residual", [str(tmp_path / "cur.zarr")], tmp_path / "run", epochs=1, val_frac=0.0)
+    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, aux_offset_weight=1.0, gated_offset=True,
+                                                              aux_offset_anchor="current"))
+    model = load_policy(train(cfg)).model.eval()
+    ds = ResidualDataset([store], all_episodes([store]), ("front", "wrist"), HW, aux_offset=True, region=True)
+    batch = {k: torch.stack([ds[(0, s)][k] for s in range(len(phases[0]))])
+             for k in ("images", "ee_pose", "base_action", "residual", "aux_offset", "region")}
+    inputs = (batch["images"], batch["ee_pose"], batch["base_action"])
+    scale = model.normalizer.residual_scale[:2]
+    with torch.no_grad():
+        cls = model._encode(*inputs)
+        e_hat = model.aux_head(cls) * scale  # [m]
+        hold = batch["ee_pose"][:, :2] - batch["base_action"][:, :2]
+        res, off = model.predict_with_aux_offset(*inputs)
+        torch.testing.assert_close(off, hold + e_hat)
+        g = torch.sigmoid(model.gate_head(cls))
+        torch.testing.assert_close(res[:, :2], model.head(cls)[:, :2] * scale + g * (hold + e_hat))
+        out = model.compute_loss(batch)
+        end_minus_x = batch["aux_offset"] + batch["base_action"][:, :2] - batch["ee_pose"][:, :2]
+        torch.testing.assert_close(out["aux_offset_l1"], ((e_hat - end_minus_x) / scale).abs().mean())
+    with pytest.raises(PolicyConfigError, match="aux_offset_anchor"):
+        dataclasses.replace(cfg.policy, aux_offset_anchor="world")
+    assert build_model(dataclasses.replace(cfg.policy, aux_offset_anchor="base")).config.aux_offset_anchor == "base"

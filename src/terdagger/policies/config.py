@@ -196,12 +196,19 @@ class ResidualConfig:
     # g is supervised by the region (pre 0, human and post 1, transition unsupervised) with a binary cross
     # entropy weighted like the auxiliary loss; needs aux_offset_weight > 0.
     gated_offset: bool = False
+    # Not in the paper ("base"): what the auxiliary head's own output is relative to. "current": it predicts
+    # e = p^h_end,xy - x_t,xy, the plug's lateral error that only the images show, and x_t,xy - A_hat_xy is added
+    # exactly (measured with "base": in closed loop the gated offset followed 0.91 of x_t - A_hat but 0.06-0.12 of
+    # e, the shortcut through the proprioceptive inputs again). Its L1 target is the same offset either way.
+    aux_offset_anchor: str = "base"
 
     def __post_init__(self) -> None:
         _check_common_vision(self)
         _check(isinstance(self.gated_offset, bool), f"gated_offset must be a bool, got {self.gated_offset!r}")
         _check(not self.gated_offset or self.aux_offset_weight > 0,
                "gated_offset=True gates the auxiliary head's offset: it needs aux_offset_weight > 0")
+        _check(self.aux_offset_anchor in POSITION_ANCHORS,
+               f"aux_offset_anchor must be one of {POSITION_ANCHORS}, got {self.aux_offset_anchor!r}")
         _check(not self.gated_offset or self.position_anchor == "base",
                "gated_offset=True adds an offset relative to A_hat: it needs position_anchor='base'")
         _check_positive_int("n_layers", self.n_layers)

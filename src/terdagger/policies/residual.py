@@ -13,6 +13,9 @@ times the weight, is added to the residual's. The executed residual never reads 
     dA_xy = head_xy + g * aux_xy,   g = sigmoid(Linear(out[:, 0]))  in [0, 1]                  # (B, 2), (B, 1)
 
 with ``g`` also supervised by the sample's region (pre 0, human / post 1; binary cross entropy).
+With ``aux_offset_anchor="current"`` the auxiliary head predicts the offset from the current pose instead,
+``e = p^h_end,xy - x_t,xy`` (which only the images show: the proprioceptive inputs give no shortcut to it), and
+the gated term adds the rest of the offset from A_hat exactly, ``aux_xy = (x_t,xy - A_hat_xy) + e_hat``.
 With ``base_action_noise_m > 0`` (not in the paper) training perturbs the base action of every non-pre
 sample, ``A_hat' = A_hat + delta``, ``dA' = dA - delta`` with ``delta ~ N(0, sigma^2 I_3)`` [m]
 (:func:`perturb_base_action`): the same commanded pose, reached from another base action.
@@ -70,13 +73,16 @@ class ResidualModel(nn.Module):
     def forward_normalized(self, images: torch.Tensor, ee_pose: torch.Tensor,
                            base_action: torch.Tensor) -> torch.Tensor:
         """Raw inputs ``(B, K, ...), (B, 7), (B, 7)`` -> normalised residual ``(B, 6)``."""
-        return self._heads(self._encode(images, ee_pose, base_action))[0]  # (B, 6)
+        return self._heads(self._encode(images, ee_pose, base_action), ee_pose, base_action)[0]  # (B, 6)
 
-    def _heads(self, cls: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-        """The CLS output ``(B, D)`` -> normalised residual ``(B, 6)``, auxiliary offset ``(B, 2)`` (scaled like
-        ``dp_xy``) and gate logit ``(B, 1)`` (None where the model has no such head)."""
+    def _heads(self, cls: torch.Tensor, ee_pose: torch.Tensor,
+               base_action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """The CLS output ``(B, D)`` -> normalised residual ``(B, 6)``, the auxiliary offset ``p^h_end,xy - A_hat_xy``
+        ``(B, 2)`` (scaled like ``dp_xy``) and the gate logit ``(B, 1)`` (None where the model has no such head)."""
         out = self.head(cls)  # (B, 6)
         aux = None if self.aux_head is None else self.aux_head(cls)  # (B, 2)
+        if aux is not None and self.config.aux_offset_anchor == "current":  # the head gives e_hat = p_end - x_t
+            aux = aux + (ee_pose[:, :2] - base_action[:, :2]) / self.normalizer.residual_scale[:2]
         if self.gate_head is None:
             return out, aux, None
         logit = self.gate_head(cls)  # (B, 1)
@@ -96,7 +102,7 @@ class ResidualModel(nn.Module):
                                 base_action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """:meth:`predict` ``(B, 6)`` and, from the same encoding, the auxiliary head's lateral offset
         ``p^h_end,xy - A_hat_xy`` ``(B, 2)`` [m] (None without an auxiliary head)."""
-        out, aux, _ = self._heads(self._encode(images, ee_pose, base_action))
+        out, aux, _ = self._heads(self._encode(images, ee_pose, base_action), ee_pose, base_action)
         residual = self._residual(out, ee_pose, base_action)
         return residual, (None if aux is None else aux * self.normalizer.residual_scale[:2])
 
@@ -106,7 +112,7 @@ class ResidualModel(nn.Module):
         if self.training and self.config.base_action_noise_m > 0:
             batch = perturb_base_action(batch, self.config.base_action_noise_m)
         cls = self._encode(batch["images"], batch["ee_pose"], batch["base_action"])  # (B, D)
-        pred, aux, logit = self._heads(cls)  # (B, 6), (B, 2) | None, (B, 1) | None
+        pred, aux, logit = self._heads(cls, batch["ee_pose"], batch["base_action"])  # (B, 6), (B, 2) | None, (B, 1) | None
         label = anchor_residual(batch["residual"], batch["ee_pose"], batch["base_action"], self.config.position_anchor)
         target = self.normalizer.normalize_residual(label)  # (B, 6)
         l1 = (pred - target).abs().mean()
