@@ -42,7 +42,7 @@ def encode(model, ds: ResidualDataset, stride: int, batch: int = 64) -> dict[str
         with torch.no_grad():
             cls = model._encode(b["images"], b["ee_pose"], b["base_action"])
             out["cls"].append(cls.numpy())
-            out["trained"].append(model.head(cls).numpy())
+            out["trained"].append(model._heads(cls, b["ee_pose"], b["base_action"])[0].numpy())  # gated, if so
             out["pose"].append(nz.normalize("ee_pose", b["ee_pose"]).numpy())
             out["action"].append(nz.normalize("action", b["base_action"]).numpy())
             out["target"].append(nz.normalize_residual(b["residual"]).numpy())

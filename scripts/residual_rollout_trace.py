@@ -69,14 +69,19 @@ def main() -> None:
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
     h, e, d = (np.concatenate(v) for v in (hold_all, e_all, res_all))
-    coef, *_ = np.linalg.lstsq(np.stack([h, e], axis=1), d, rcond=None)
     out = {"task": args.task, "policy": args.policy, "residual": residual, "below_mm": args.below_mm,
-           "steps": int(len(d)), "fit_dA_y": {"a_hold": round(float(coef[0]), 3), "b_image_error": round(float(coef[1]), 3)},
+           "steps": int(len(d)), "fit_dA_y": _fit(h, e, d),
            "std_mm": {"hold_y": round(1e3 * float(h.std()), 2), "e_y": round(1e3 * float(e.std()), 2)},
            "trials": rows}
     if replay is not None:
         out["aux"] = replay.summary()
     print(json.dumps(out, indent=1))
+
+
+def _fit(hold: np.ndarray, e: np.ndarray, y: np.ndarray) -> dict:
+    """Least squares ``y ~ a * hold + b * e`` over the steps."""
+    coef, *_ = np.linalg.lstsq(np.stack([hold, e], axis=1), y, rcond=None)
+    return {"a_hold": round(float(coef[0]), 3), "b_image_error": round(float(coef[1]), 3)}
 
 
 class _Replay:
@@ -114,8 +119,7 @@ class _Replay:
 
     def summary(self) -> dict:
         aux, h, e = (np.concatenate(v) for v in (self.aux, self.hold, self.e))
-        coef, *_ = np.linalg.lstsq(np.stack([h, e], axis=1), aux, rcond=None)
-        out = {"fit_aux_y": {"a_hold": round(float(coef[0]), 3), "b_image_error": round(float(coef[1]), 3)},
+        out = {"fit_aux_y": _fit(h, e, aux),
                "median_abs_aux_miss_y_mm": round(1e3 * float(np.median(np.abs(aux - h - e))), 2),
                "replay_max_abs_diff_m": float(max(self.raw_gap))}  # the replay reproduces the rollout's residual
         if self.gate:
