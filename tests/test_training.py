@@ -506,4 +506,6 @@ def test_a_current_anchored_auxiliary_offset_adds_the_exact_hold_to_the_images_e
         torch.testing.assert_close(out["aux_offset_l1"], ((e_hat - end_minus_x) / scale).abs().mean())
     with pytest.raises(PolicyConfigError, match="aux_offset_anchor"):
         dataclasses.replace(cfg.policy, aux_offset_anchor="world")
+    with pytest.raises(PolicyConfigError, match="aux_offset_weight > 0"):  # no aux head: would be a silent no-op
+        dataclasses.replace(cfg.policy, aux_offset_weight=0.0, gated_offset=False)
     assert build_model(dataclasses.replace(cfg.policy, aux_offset_anchor="base")).config.aux_offset_anchor == "base"

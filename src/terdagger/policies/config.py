@@ -209,6 +209,8 @@ class ResidualConfig:
                "gated_offset=True gates the auxiliary head's offset: it needs aux_offset_weight > 0")
         _check(self.aux_offset_anchor in POSITION_ANCHORS,
                f"aux_offset_anchor must be one of {POSITION_ANCHORS}, got {self.aux_offset_anchor!r}")
+        _check(self.aux_offset_anchor == "base" or self.aux_offset_weight > 0,
+               "aux_offset_anchor='current' re-anchors the auxiliary head: it needs aux_offset_weight > 0")
         _check(not self.gated_offset or self.position_anchor == "base",
                "gated_offset=True adds an offset relative to A_hat: it needs position_anchor='base'")
         _check_positive_int("n_layers", self.n_layers)
