@@ -476,6 +476,47 @@ def test_a_gated_offset_residual_adds_the_gated_auxiliary_offset_to_the_lateral_
         dataclasses.replace(cfg.policy, gated_offset=1)
 
 
+def test_a_replacing_gated_offset_blends_head_and_offset_and_trains_the_head_alone_on_the_residual(data, tmp_path):
+    """gated_offset_mode="replace": dp_xy = (1 - g) head_xy + g aux_xy (checked against the raw heads and at the
+    gate's limits); the residual L1 gives no gradient to the gate or the aux head, the aux and gate losses do."""
+    from terdagger.policies.checkpoint import build_model
+
+    phases = [[0] * 4 + [1] + [2] * 6 + [3] * 3]
+    store = _region_store(tmp_path / "rep.zarr", phases)
+    cfg = tiny_train_config("residual", [str(tmp_path / "rep.zarr")], tmp_path / "run", epochs=1, val_frac=0.0)
+    pcfg = dataclasses.replace(cfg.policy, aux_offset_weight=1.0, gated_offset=True, aux_offset_anchor="current",
+                               gated_offset_mode="replace")
+    model = load_policy(train(dataclasses.replace(cfg, policy=pcfg))).model.eval()
+    ds = ResidualDataset([store], all_episodes([store]), ("front", "wrist"), HW, aux_offset=True, region=True)
+    batch = {k: torch.stack([ds[(0, s)][k] for s in range(len(phases[0]))])
+             for k in ("images", "ee_pose", "base_action", "residual", "aux_offset", "region")}
+    inputs = (batch["images"], batch["ee_pose"], batch["base_action"])
+    scale = model.normalizer.residual_scale
+    with torch.no_grad():
+        cls = model._encode(*inputs)
+        head, g = model.head(cls), torch.sigmoid(model.gate_head(cls))
+        off = model.predict_with_aux_offset(*inputs)[1] / scale[:2]  # hold + e_hat, normalised
+        res = model.predict(*inputs)
+        torch.testing.assert_close(res[:, :2], ((1 - g) * head[:, :2] + g * off) * scale[:2])
+        torch.testing.assert_close(res[:, 2:], head[:, 2:] * scale[2:])
+        for bias, want in ((40.0, off), (-40.0, head[:, :2])):  # g = 1: the offset alone; g = 0: the head alone
+            model.gate_head.bias.fill_(bias)
+            torch.testing.assert_close(model.predict(*inputs)[:, :2], want * scale[:2])
+        model.gate_head.bias.fill_(0.0)
+    model.train()
+    for name, parts in (("residual_l1", ("head",)), ("aux_offset_l1", ("aux_head",)), ("gate_bce", ("gate_head",))):
+        model.zero_grad()
+        model.compute_loss(batch)[name].backward()
+        for mod in ("head", "aux_head", "gate_head"):
+            grad = getattr(model, mod).weight.grad
+            moved = grad is not None and bool(grad.abs().sum() > 0)
+            assert moved == (mod in parts), (name, mod)
+    with pytest.raises(PolicyConfigError, match="gated_offset_mode"):
+        dataclasses.replace(pcfg, gated_offset_mode="mix")
+    with pytest.raises(PolicyConfigError, match="needs gated_offset=True"):
+        dataclasses.replace(pcfg, gated_offset=False)
+
+
 def test_a_current_anchored_auxiliary_offset_adds_the_exact_hold_to_the_images_error(data, tmp_path):
     """aux_offset_anchor="current": the aux head's raw output is e_hat = p_end - x_t (scaled like dp_xy), the
     offset handed on (to the gate and predict_with_aux_offset) is x_t - A_hat + e_hat, and the L1 target is the

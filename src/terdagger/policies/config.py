@@ -28,6 +28,7 @@ POLICY_TYPES: tuple[str, ...] = ("act", "filic", "base", "residual")
 BACKBONES: tuple[str, ...] = ("resnet18", "small_cnn")
 CAMERAS: tuple[str, ...] = ("front", "wrist")
 POSITION_ANCHORS: tuple[str, ...] = ("base", "current")  # ResidualConfig.position_anchor
+GATED_OFFSET_MODES: tuple[str, ...] = ("add", "replace")  # ResidualConfig.gated_offset_mode
 
 
 class PolicyConfigError(ValueError):
@@ -201,6 +202,13 @@ class ResidualConfig:
     # exactly (measured with "base": in closed loop the gated offset followed 0.91 of x_t - A_hat but 0.06-0.12 of
     # e, the shortcut through the proprioceptive inputs again). Its L1 target is the same offset either way.
     aux_offset_anchor: str = "base"
+    # Not in the paper ("add", the composition above): how the gated offset enters dp_xy. "replace":
+    # dp_xy = (1 - g) * head_xy + g * aux_xy, and in training the residual L1 reaches the head only (aux and g
+    # detached there; each keeps its own loss). Measured with "add" + aux_offset_anchor="current" (usb): the head
+    # learns the human's lag behind its end pose, head ~ -0.58 e_y, 0.46 (x_t - A_hat)_x, which cancels most of
+    # the image-driven offset: the executed dA_y ~ 1.00 hold + 0.05 e, i.e. the lateral target follows x_t (no
+    # lateral stiffness), and the jams end 1-2 mm off in x, where the base alone is exact.
+    gated_offset_mode: str = "add"
 
     def __post_init__(self) -> None:
         _check_common_vision(self)
@@ -211,6 +219,10 @@ class ResidualConfig:
                f"aux_offset_anchor must be one of {POSITION_ANCHORS}, got {self.aux_offset_anchor!r}")
         _check(self.aux_offset_anchor == "base" or self.aux_offset_weight > 0,
                "aux_offset_anchor='current' re-anchors the auxiliary head: it needs aux_offset_weight > 0")
+        _check(self.gated_offset_mode in GATED_OFFSET_MODES,
+               f"gated_offset_mode must be one of {GATED_OFFSET_MODES}, got {self.gated_offset_mode!r}")
+        _check(self.gated_offset_mode == "add" or self.gated_offset,
+               "gated_offset_mode='replace' chooses how the gated offset enters: it needs gated_offset=True")
         _check(not self.gated_offset or self.position_anchor == "base",
                "gated_offset=True adds an offset relative to A_hat: it needs position_anchor='base'")
         _check_positive_int("n_layers", self.n_layers)

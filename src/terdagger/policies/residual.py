@@ -12,7 +12,12 @@ times the weight, is added to the residual's. The executed residual never reads 
 
     dA_xy = head_xy + g * aux_xy,   g = sigmoid(Linear(out[:, 0]))  in [0, 1]                  # (B, 2), (B, 1)
 
-with ``g`` also supervised by the sample's region (pre 0, human / post 1; binary cross entropy).
+with ``g`` also supervised by the sample's region (pre 0, human / post 1; binary cross entropy), or with
+``gated_offset_mode="replace"``
+
+    dA_xy = (1 - g) * head_xy + g * aux_xy                                                     # (B, 2)
+
+where the residual L1 trains the head alone (``g`` and ``aux`` detached in it; they keep their own losses).
 With ``aux_offset_anchor="current"`` the auxiliary head predicts the offset from the current pose instead,
 ``e = p^h_end,xy - x_t,xy`` (which only the images show: the proprioceptive inputs give no shortcut to it), and
 the gated term adds the rest of the offset from A_hat exactly, ``aux_xy = (x_t,xy - A_hat_xy) + e_hat``.
@@ -75,10 +80,11 @@ class ResidualModel(nn.Module):
         """Raw inputs ``(B, K, ...), (B, 7), (B, 7)`` -> normalised residual ``(B, 6)``."""
         return self._heads(self._encode(images, ee_pose, base_action), ee_pose, base_action)[0]  # (B, 6)
 
-    def _heads(self, cls: torch.Tensor, ee_pose: torch.Tensor,
-               base_action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+    def _heads(self, cls: torch.Tensor, ee_pose: torch.Tensor, base_action: torch.Tensor,
+               detach_gated: bool = False) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """The CLS output ``(B, D)`` -> normalised residual ``(B, 6)``, the auxiliary offset ``p^h_end,xy - A_hat_xy``
-        ``(B, 2)`` (scaled like ``dp_xy``) and the gate logit ``(B, 1)`` (None where the model has no such head)."""
+        ``(B, 2)`` (scaled like ``dp_xy``) and the gate logit ``(B, 1)`` (None where the model has no such head).
+        ``detach_gated`` (training, "replace" mode): the residual's gate and offset carry no gradient."""
         out = self.head(cls)  # (B, 6)
         aux = None if self.aux_head is None else self.aux_head(cls)  # (B, 2)
         if aux is not None and self.config.aux_offset_anchor == "current":  # the head gives e_hat = p_end - x_t
@@ -86,7 +92,15 @@ class ResidualModel(nn.Module):
         if self.gate_head is None:
             return out, aux, None
         logit = self.gate_head(cls)  # (B, 1)
-        xy = out[:, :2] + torch.sigmoid(logit) * aux  # dp_xy = head_xy + g * aux_xy (normalised alike)
+        g = torch.sigmoid(logit)
+        if self.config.gated_offset_mode == "replace":
+            if detach_gated:
+                g, aux_in = g.detach(), aux.detach()
+            else:
+                aux_in = aux
+            xy = (1.0 - g) * out[:, :2] + g * aux_in  # dp_xy = (1 - g) head_xy + g aux_xy
+        else:
+            xy = out[:, :2] + g * aux  # dp_xy = head_xy + g * aux_xy (normalised alike)
         return torch.cat([xy, out[:, 2:]], dim=1), aux, logit
 
     def predict(self, images: torch.Tensor, ee_pose: torch.Tensor, base_action: torch.Tensor) -> torch.Tensor:
@@ -112,7 +126,8 @@ class ResidualModel(nn.Module):
         if self.training and self.config.base_action_noise_m > 0:
             batch = perturb_base_action(batch, self.config.base_action_noise_m)
         cls = self._encode(batch["images"], batch["ee_pose"], batch["base_action"])  # (B, D)
-        pred, aux, logit = self._heads(cls, batch["ee_pose"], batch["base_action"])  # (B, 6), (B, 2) | None, (B, 1) | None
+        pred, aux, logit = self._heads(cls, batch["ee_pose"], batch["base_action"],
+                                       detach_gated=True)  # (B, 6), (B, 2) | None, (B, 1) | None
         label = anchor_residual(batch["residual"], batch["ee_pose"], batch["base_action"], self.config.position_anchor)
         target = self.normalizer.normalize_residual(label)  # (B, 6)
         l1 = (pred - target).abs().mean()
