@@ -18,7 +18,8 @@ cancels the base's downward push has dA_z ~ hold_z > 0).
 ``--aux`` (a residual with an auxiliary offset head, one checkpoint): the rollouts record their images, and the
 recorded steps are replayed through the model to fit its auxiliary y output the same way (``aux_y ~ a * hold_y +
 b * e_y``; its target is hold + e) and, with ``gated_offset``, the gate's median below and above the height.
-One JSON object on stdout.
+``--axis x`` does all of this for the x axis instead (keys ``..._x``; the socket's x is fixed, so there the
+ideal correction is the base's own x and any image-driven output is noise). One JSON object on stdout.
 """
 import argparse
 import json
@@ -39,13 +40,15 @@ def main() -> None:
     ap.add_argument("seeds", type=int, nargs="+")
     ap.add_argument("--below-mm", type=float, default=60.0, help="steps with the TCP under this height [mm]")
     ap.add_argument("--aux", action="store_true", help="also replay the auxiliary offset head (and gate)")
+    ap.add_argument("--axis", choices=("x", "y"), default="y", help="the lateral axis to split and fit")
     args = ap.parse_args()
     torch.set_num_threads(1)
     residual = args.residual.split(",") if "," in args.residual else args.residual
     runner = make_runner(args.policy, residual)
     env = make_env_for(args.task, runner)
     rows, hold_all, e_all, res_all = [], [], [], []
-    replay = _Replay(residual) if args.aux else None
+    i, ax = "xy".index(args.axis), args.axis
+    replay = _Replay(residual, i) if args.aux else None
     for seed in args.seeds:
         r = run_policy(env, runner, seed, record_images=args.aux)
         aligned = env.target_tcp_pose(0.0)  # (7,), fixed for the episode
@@ -53,25 +56,25 @@ def main() -> None:
         below = (x[:, 2] - aligned[2]) < 1e-3 * args.below_mm
         hold, e = x - a_hat, aligned[None, :3] - x  # (T, 3)
         row = {"seed": seed, "termination": r.termination, "steps_below": int(below.sum()),
-               "final_abs_e_y_mm": round(1e3 * abs(float(e[-1, 1])), 2),
+               f"final_abs_e_{ax}_mm": round(1e3 * abs(float(e[-1, i])), 2),
                "final_height_mm": round(1e3 * float(x[-1, 2] - aligned[2]), 2),  # TCP above its aligned pose
                "last50_dA_z_mm": round(1e3 * float(res[-50:, 2].mean()), 2),
                "last50_hold_z_mm": round(1e3 * float(hold[-50:, 2].mean()), 2),
-               "median_abs_e_y_mm": None, "median_abs_miss_y_mm": None}
+               f"median_abs_e_{ax}_mm": None, f"median_abs_miss_{ax}_mm": None}
         if below.any():
-            hold_all.append(hold[below, 1])
-            e_all.append(e[below, 1])
-            res_all.append(res[below, 1])
-            row["median_abs_e_y_mm"] = round(1e3 * float(np.median(np.abs(e_all[-1]))), 2)
-            row["median_abs_miss_y_mm"] = round(1e3 * float(np.median(np.abs(res_all[-1] - hold_all[-1] - e_all[-1]))), 2)
+            hold_all.append(hold[below, i])
+            e_all.append(e[below, i])
+            res_all.append(res[below, i])
+            row[f"median_abs_e_{ax}_mm"] = round(1e3 * float(np.median(np.abs(e_all[-1]))), 2)
+            row[f"median_abs_miss_{ax}_mm"] = round(1e3 * float(np.median(np.abs(res_all[-1] - hold_all[-1] - e_all[-1]))), 2)
         if replay is not None:
             replay.add(r.arrays, below, hold, e)
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
     h, e, d = (np.concatenate(v) for v in (hold_all, e_all, res_all))
     out = {"task": args.task, "policy": args.policy, "residual": residual, "below_mm": args.below_mm,
-           "steps": int(len(d)), "fit_dA_y": _fit(h, e, d),
-           "std_mm": {"hold_y": round(1e3 * float(h.std()), 2), "e_y": round(1e3 * float(e.std()), 2)},
+           "steps": int(len(d)), f"fit_dA_{ax}": _fit(h, e, d),
+           "std_mm": {f"hold_{ax}": round(1e3 * float(h.std()), 2), f"e_{ax}": round(1e3 * float(e.std()), 2)},
            "trials": rows}
     if replay is not None:
         out["aux"] = replay.summary()
@@ -87,7 +90,7 @@ def _fit(hold: np.ndarray, e: np.ndarray, y: np.ndarray) -> dict:
 class _Replay:
     """The auxiliary head's lateral output (and the gate) on the recorded steps of the rollouts."""
 
-    def __init__(self, residual) -> None:
+    def __init__(self, residual, axis: int) -> None:
         from terdagger.policies import load_policy
 
         if not isinstance(residual, str):
@@ -95,6 +98,7 @@ class _Replay:
         self.model = load_policy(residual).model.eval()
         if getattr(self.model, "aux_head", None) is None:
             raise SystemExit(f"{residual} has no auxiliary offset head (trained with aux_offset_weight = 0)")
+        self.i = axis
         self.aux, self.hold, self.e, self.gate, self.below, self.raw_gap = [], [], [], [], [], []
 
     def add(self, arrays, below, hold, e) -> None:
@@ -107,9 +111,9 @@ class _Replay:
             out, aux, logit = m._heads(cls, pose, base)
             res = m._residual(out, pose, base).numpy()
         scale = m.normalizer.residual_scale[:2].numpy()
-        self.aux.append((aux.numpy() * scale)[below, 1])
-        self.hold.append(hold[below, 1])
-        self.e.append(e[below, 1])
+        self.aux.append((aux.numpy() * scale)[below, self.i])
+        self.hold.append(hold[below, self.i])
+        self.e.append(e[below, self.i])
         self.below.append(below)
         if logit is not None:
             self.gate.append(torch.sigmoid(logit[:, 0]).numpy())
@@ -119,8 +123,9 @@ class _Replay:
 
     def summary(self) -> dict:
         aux, h, e = (np.concatenate(v) for v in (self.aux, self.hold, self.e))
-        out = {"fit_aux_y": _fit(h, e, aux),
-               "median_abs_aux_miss_y_mm": round(1e3 * float(np.median(np.abs(aux - h - e))), 2),
+        ax = "xy"[self.i]
+        out = {f"fit_aux_{ax}": _fit(h, e, aux),
+               f"median_abs_aux_miss_{ax}_mm": round(1e3 * float(np.median(np.abs(aux - h - e))), 2),
                "replay_max_abs_diff_m": float(max(self.raw_gap))}  # the replay reproduces the rollout's residual
         if self.gate:
             g, below = np.concatenate(self.gate), np.concatenate(self.below)
