@@ -5,7 +5,7 @@
 ROUND_DIR is a finished round r0's folder (``round_<tag>.json`` in it, e.g. ``runs/exp/usb_dagger/round_4``);
 rounds r0 + 1 .. R go beside it (``ROUND_DIR/../round_r``), with the loop's defaults (threshold, simulated human,
 50 corrections, 50 trials) and the same base policy. Round r0 + 1 rolls out r0's residual (with
-``--rollout-seeds``: the mean of it and every ``residual_seed*`` beside it, e.g. from ``dagger_rounds.py --seed``)
+``--rollout-seeds``: the mean of it and every ``residual_<tag>_seed*`` beside it, e.g. from ``dagger_rounds.py --seed``)
 and trains K residuals (seeds 0..K-1) on the samples of rounds 1..r0 + 1; the rounds after roll out the mean of
 the round before (``terdagger.experiments.dagger.continue_rounds``).
 """
@@ -24,7 +24,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, required=True, help="the last round to run")
     ap.add_argument("--residual-seeds", type=int, default=1, help="residuals trained per round (their mean is used)")
     ap.add_argument("--rollout-seeds", action="store_true",
-                    help="roll the next round out with the mean of ROUND_DIR's residual and its residual_seed*")
+                    help="roll the next round out with the mean of ROUND_DIR's residual and its residual_*_seed*")
     args = ap.parse_args()
     torch.set_num_threads(1)
     path = args.round_dir / summary_name()
@@ -33,7 +33,8 @@ def main() -> None:
     done = json.loads(path.read_text())
     residual = done["residual"] if isinstance(done["residual"], list) else [done["residual"]]
     if args.rollout_seeds:
-        residual += sorted(str(p / "last.pt") for p in args.round_dir.glob("residual_seed*") if (p / "last.pt").exists())
+        extra = sorted(str(p / "last.pt") for p in args.round_dir.glob("residual_*_seed*") if (p / "last.pt").exists())
+        residual += [c for c in extra if c not in residual]  # a round trained with --residual-seeds lists them
     cfg = RoundConfig(task=done["task"], policy=done["policy"], out=str(args.round_dir.parent), rounds=args.rounds,
                       residual_seeds=args.residual_seeds)
     summary = continue_rounds(cfg, done["round"] + 1, residual[0] if len(residual) == 1 else residual,

@@ -7,7 +7,8 @@ The same as ``terdagger dagger --rounds R --round1 WORK/TASK/ter/<tag>/last.pt W
 simulated human (seeds from 200000 + 10000 (r - 1)) until 50 corrections, builds their four-region samples,
 trains a fresh residual on the samples of rounds 1..r and evaluates it over 50 trials, in ``OUT/round_r``;
 rounds already evaluated are read back, not run again. ``--seed S`` (S > 0) then trains round R's residual
-again with training seed S on the same samples and writes ``OUT/round_R/eval_seedS.json``.
+again with training seed S on the same samples, into ``OUT/round_R/residual_<tag>_seedS`` (the folder
+``--residual-seeds`` gives seed S, so either reuses the other's run), and writes ``OUT/round_R/eval_seedS.json``.
 """
 import argparse
 import json
@@ -39,7 +40,7 @@ def main() -> None:
     if args.seed == 0:
         return
     last = round_dir(out, args.rounds)
-    ckpt = train_or_resume("cpu", "residual", summary["residual_data"], last / f"residual_seed{args.seed}",
+    ckpt = train_or_resume("cpu", "residual", summary["residual_data"], last / f"residual_{tag}_seed{args.seed}",
                            progress=False, seed=args.seed, threads=1)
     ev = evaluate_policy(args.task, cfg.policy, ckpt, cfg.eval_episodes)
     (last / f"eval_seed{args.seed}.json").write_text(json.dumps(ev.to_json(), indent=1))
