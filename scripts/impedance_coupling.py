@@ -1,0 +1,70 @@
+"""How far a vertical step of the target moves the TCP sideways: the J^T impedance law's axis coupling.
+
+    python scripts/impedance_coupling.py [--task two_pin] [--seed 100000] [--steps-mm 2 5 10] \
+        [--ref-speeds 0.3 0.1 0.03] > coupling.json
+
+The controller (``tau = J^T (K e + D e_dot) + bias``, the paper's) shapes no inertia: a force along z also
+accelerates the TCP along x and y through the off-diagonal terms of the arm's Cartesian inertia. From the
+episode's start the TCP is first brought to and held (3 s) at ``--hold-mm`` above its aligned pose at the socket top
+(``env.target_tcp_pose``; reached at the limited reference speed), then the target steps down by each ``--steps-mm`` with x and y unchanged; the
+script reports the largest |x| and |y| tracking error over the next second [mm], for each reference speed limit
+(``SafetyLimits.max_ref_speed_m_s``; 0.3 m/s is the default). Compare with the chamfer's capture range
+(``TaskSpec.capture_range_m``): a plug that reaches the socket that far off laterally jams.
+One JSON object on stdout.
+"""
+import argparse
+import dataclasses
+import json
+
+import numpy as np
+
+import terdagger.sim.env as sim_env
+from terdagger.sim import get_task
+
+
+def step_response(task: str, seed: int, hold_m: float, step_m: float, ref_speed_m_s: float) -> dict:
+    """Largest lateral tracking error [mm] in the second after a ``step_m`` drop of the target."""
+    base_limits = sim_env.workspace_limits
+    sim_env.workspace_limits = lambda spec: dataclasses.replace(base_limits(spec), max_ref_speed_m_s=ref_speed_m_s)
+    try:
+        env = sim_env.InsertionEnv(task, image_hw=(24, 32))
+    finally:
+        sim_env.workspace_limits = base_limits
+    obs, _ = env.reset(seed=seed)
+    target = env.target_tcp_pose(0.0)
+    target[2] += hold_m
+    travel_s = float(np.linalg.norm(target[:3] - obs["ee_pose"][:3])) / ref_speed_m_s
+    for _ in range(int(50 * (travel_s + 3.0))):  # there at the limited speed, then 3 s at 50 Hz: settled
+        obs, *_ = env.step(target)
+    settled = 1e3 * np.abs(target[:2] - obs["ee_pose"][:2])
+    target[2] -= step_m
+    err = []
+    for _ in range(50):
+        obs, *_ = env.step(target)
+        err.append(1e3 * (target[:3] - obs["ee_pose"][:3]))
+    err = np.abs(np.array(err))
+    return {"step_mm": 1e3 * step_m, "ref_speed_m_s": ref_speed_m_s,
+            "settled_xy_mm": [round(float(v), 4) for v in settled],
+            "max_abs_x_mm": round(float(err[:, 0].max()), 3), "max_abs_y_mm": round(float(err[:, 1].max()), 3),
+            "final_abs_z_mm": round(float(err[-1, 2]), 3)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--task", default="two_pin")
+    ap.add_argument("--seed", type=int, default=100000)
+    ap.add_argument("--hold-mm", type=float, default=15.0, help="height above the aligned pose before the step")
+    ap.add_argument("--steps-mm", type=float, nargs="+", default=[2.0, 5.0, 10.0])
+    ap.add_argument("--ref-speeds", type=float, nargs="+", default=[0.3, 0.1, 0.03], help="[m/s]")
+    args = ap.parse_args()
+    if any(s >= args.hold_mm for s in args.steps_mm):
+        raise SystemExit("each --steps-mm must stay below --hold-mm (the step would hit the socket)")
+    rows = [step_response(args.task, args.seed, 1e-3 * args.hold_mm, 1e-3 * s, v)
+            for v in args.ref_speeds for s in args.steps_mm]
+    capture_mm = 1e3 * get_task(args.task).capture_range_m
+    print(json.dumps({"task": args.task, "seed": args.seed, "hold_mm": args.hold_mm,
+                      "capture_range_mm": round(capture_mm, 3), "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
