@@ -82,7 +82,11 @@ def main() -> None:
 
 
 def _fit(hold: np.ndarray, e: np.ndarray, y: np.ndarray) -> dict:
-    """Least squares ``y ~ a * hold + b * e`` over the steps."""
+    """Least squares ``y ~ a * hold + b * e`` over the steps. Where the base is exact on the axis (x: the
+    socket's x is fixed) hold = -e and only a - b is defined: then ``y ~ c * hold`` (``c_hold_collinear``)."""
+    if abs(np.corrcoef(hold, e)[0, 1]) > 0.999:
+        c = float(hold @ y / (hold @ hold))
+        return {"c_hold_collinear": round(c, 3)}
     coef, *_ = np.linalg.lstsq(np.stack([hold, e], axis=1), y, rcond=None)
     return {"a_hold": round(float(coef[0]), 3), "b_image_error": round(float(coef[1]), 3)}
 
