@@ -18,18 +18,14 @@ import json
 
 import numpy as np
 
-import terdagger.sim.env as sim_env
-from terdagger.sim import get_task
+from terdagger.sim import InsertionEnv, get_task
+from terdagger.sim.env import workspace_limits
 
 
-def step_response(task: str, seed: int, hold_m: float, step_m: float, ref_speed_m_s: float) -> dict:
+def step_response(env: InsertionEnv, seed: int, hold_m: float, step_m: float, ref_speed_m_s: float) -> dict:
     """Largest lateral tracking error [mm] in the second after a ``step_m`` drop of the target."""
-    base_limits = sim_env.workspace_limits
-    sim_env.workspace_limits = lambda spec: dataclasses.replace(base_limits(spec), max_ref_speed_m_s=ref_speed_m_s)
-    try:
-        env = sim_env.InsertionEnv(task, image_hw=(24, 32))
-    finally:
-        sim_env.workspace_limits = base_limits
+    ctrl = env.robot.controller
+    ctrl.set_limits(dataclasses.replace(workspace_limits(env.task), max_ref_speed_m_s=ref_speed_m_s))
     obs, _ = env.reset(seed=seed)
     target = env.target_tcp_pose(0.0)
     target[2] += hold_m
@@ -59,7 +55,8 @@ def main() -> None:
     args = ap.parse_args()
     if any(s >= args.hold_mm for s in args.steps_mm):
         raise SystemExit("each --steps-mm must stay below --hold-mm (the step would hit the socket)")
-    rows = [step_response(args.task, args.seed, 1e-3 * args.hold_mm, 1e-3 * s, v)
+    env = InsertionEnv(args.task, image_hw=(24, 32))  # images unused: the smallest
+    rows = [step_response(env, args.seed, 1e-3 * args.hold_mm, 1e-3 * s, v)
             for v in args.ref_speeds for s in args.steps_mm]
     capture_mm = 1e3 * get_task(args.task).capture_range_m
     print(json.dumps({"task": args.task, "seed": args.seed, "hold_mm": args.hold_mm,

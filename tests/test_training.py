@@ -479,8 +479,6 @@ def test_a_gated_offset_residual_adds_the_gated_auxiliary_offset_to_the_lateral_
 def test_a_replacing_gated_offset_blends_head_and_offset_and_trains_the_head_alone_on_the_residual(data, tmp_path):
     """gated_offset_mode="replace": dp_xy = (1 - g) head_xy + g aux_xy (checked against the raw heads and at the
     gate's limits); the residual L1 gives no gradient to the gate or the aux head, the aux and gate losses do."""
-    from terdagger.policies.checkpoint import build_model
-
     phases = [[0] * 4 + [1] + [2] * 6 + [3] * 3]
     store = _region_store(tmp_path / "rep.zarr", phases)
     cfg = tiny_train_config("residual", [str(tmp_path / "rep.zarr")], tmp_path / "run", epochs=1, val_frac=0.0)

@@ -94,10 +94,7 @@ class ResidualModel(nn.Module):
         logit = self.gate_head(cls)  # (B, 1)
         g = torch.sigmoid(logit)
         if self.config.gated_offset_mode == "replace":
-            if detach_gated:
-                g, aux_in = g.detach(), aux.detach()
-            else:
-                aux_in = aux
+            g, aux_in = (g.detach(), aux.detach()) if detach_gated else (g, aux)  # aux itself keeps its loss
             xy = (1.0 - g) * out[:, :2] + g * aux_in  # dp_xy = (1 - g) head_xy + g aux_xy
         else:
             xy = out[:, :2] + g * aux  # dp_xy = head_xy + g * aux_xy (normalised alike)
