@@ -3,8 +3,8 @@
     python scripts/dagger_continue.py ROUND_DIR --rounds R [--residual-seeds K] [--rollout-seeds]
 
 ROUND_DIR is a finished round r0's folder (``round_<tag>.json`` in it, e.g. ``runs/exp/usb_dagger/round_4``);
-rounds r0 + 1 .. R go beside it (``ROUND_DIR/../round_r``), with the loop's defaults (threshold, simulated human,
-50 corrections, 50 trials) and the same base policy. Round r0 + 1 rolls out r0's residual (with
+rounds r0 + 1 .. R go beside it (``ROUND_DIR/../round_r``), with round r0's recorded inputs (base policy, threshold,
+simulated human, residual overrides such as ``gated_offset_mode``, corrections, trials; ``config_from_summary``). Round r0 + 1 rolls out r0's residual (with
 ``--rollout-seeds``: the mean of it and every ``residual_<tag>_seed*`` beside it, e.g. from ``dagger_rounds.py --seed``)
 and trains K residuals (seeds 0..K-1) on the samples of rounds 1..r0 + 1; the rounds after roll out the mean of
 the round before (``terdagger.experiments.dagger.continue_rounds``).
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from terdagger.experiments.dagger import RoundConfig, continue_rounds, summary_name
+from terdagger.experiments.dagger import config_from_summary, continue_rounds, summary_name
 
 
 def main() -> None:
@@ -35,8 +35,7 @@ def main() -> None:
     if args.rollout_seeds:
         extra = sorted(str(p / "last.pt") for p in args.round_dir.glob("residual_*_seed*") if (p / "last.pt").exists())
         residual += [c for c in extra if c not in residual]  # a round trained with --residual-seeds lists them
-    cfg = RoundConfig(task=done["task"], policy=done["policy"], out=str(args.round_dir.parent), rounds=args.rounds,
-                      residual_seeds=args.residual_seeds)
+    cfg = config_from_summary(done, args.round_dir.parent, args.rounds, args.residual_seeds)
     summary = continue_rounds(cfg, done["round"] + 1, residual[0] if len(residual) == 1 else residual,
                               done["residual_data"])
     print(json.dumps({"rounds": summary["rounds"]}))

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from terdagger.data import EpisodeStore
-from terdagger.experiments.dagger import RoundConfig, continue_rounds
+from terdagger.experiments.dagger import RoundConfig, _round_inputs, config_from_summary, continue_rounds
 
 CLI = [sys.executable, "-m", "terdagger.cli"]
 TINY = ["--set", "image_hw=48,64", "--set", "cnn_channels=8,8,8", "--set", "d_model=32", "--set", "n_heads=2",
@@ -95,11 +95,15 @@ def _check_rounds_on_a_finished_round1(ckpt, summary, tmp_path):
 
 
 def _check_continue_after_round2(ckpt, s2, out):
-    """continue_rounds puts round 3 after a round 2 finished by another config (there two residuals, here one):
+    """continue_rounds puts round 3 after a round 2 finished by another config (there two residuals, here one; the
+    rest rebuilt from round 2's recorded inputs, as scripts/dagger_continue.py does):
     it rolls out the mean of round 2's residuals and trains on rounds 1-3's samples; a second call reads it back."""
-    overrides = dict(kv.split("=", 1) for kv in TINY[1::2])
-    cfg = RoundConfig("usb", str(ckpt), str(out), 1, threshold=-1.0, residual_epochs=1, residual_overrides=overrides,
-                      eval_episodes=1, eval_max_steps=15, rounds=3)
+    cfg = config_from_summary(s2, out, rounds=3)  # round 2's inputs, one residual
+    assert cfg.residual_overrides == dict(kv.split("=", 1) for kv in TINY[1::2]) and cfg.threshold == -1.0
+    assert _round_inputs(config_from_summary(s2, out, 3, residual_seeds=2), s2["rollout_residual"],
+                         s2["residual_data"][:1]) == s2["inputs"]  # the round's config, rebuilt whole
+    with pytest.raises(ValueError, match="records no inputs"):
+        config_from_summary({k: v for k, v in s2.items() if k != "inputs"}, out, 3)
     s3 = continue_rounds(cfg, 3, s2["residual"], s2["residual_data"])
     assert [h["round"] for h in s3["rounds"]] == [3]
     assert EpisodeStore.open(out / "round_3" / "corrections.zarr").meta["residual"] == s2["residual"]

@@ -28,7 +28,7 @@ import numpy as np
 from terdagger.data import EpisodeStore, Source, float_key, pose_key
 from terdagger.editing import REGIONS, apply_residual, correct_trajectory, pose_residual, residual_samples
 from terdagger.experts import HumanModel, correct
-from terdagger.experts.scripted import PHASE_INSERT, PHASE_REPOSITION
+from terdagger.experts.scripted import PHASE_INSERT, PHASE_REPOSITION, ScriptedExpert
 
 OBS_KEYS = ("front", "wrist", "ee_pose", "ee_wrench", "joint_pos", "joint_vel", "joint_torque")
 DAGGER_SEED0 = 200_000  # rollouts for corrections (evaluation uses 100_000+, demonstrations 0+)
@@ -429,6 +429,25 @@ class RoundConfig:
             for path in self.round1:
                 if not Path(path).exists():
                     raise FileNotFoundError(f"round 1 artifact {path} does not exist")
+
+
+def config_from_summary(summary: dict, out: str | Path, rounds: int, residual_seeds: int = 1) -> RoundConfig:
+    """The config that made a finished round (its summary's recorded ``inputs``), to run rounds up to ``rounds``
+    in ``out`` with the same threshold, simulated human, residual overrides and schedule. A summary written
+    before the inputs were recorded is refused: the loop's defaults would silently change the variant."""
+    inputs = summary.get("inputs")
+    if not isinstance(inputs, dict):
+        raise ValueError(f"round {summary.get('round')} of {summary.get('task')} records no inputs: "
+                         "its config cannot be reconstructed; pass a RoundConfig yourself")
+    human = dict(inputs["human"])
+    human["expert"] = ScriptedExpert(**human["expert"])
+    return RoundConfig(
+        task=inputs["task"], policy=inputs["policy"], out=str(out), corrections=inputs["corrections"],
+        profile=inputs["profile"], threshold=inputs["threshold"], n_points=inputs["n_points"],
+        regions=tuple(inputs["regions"]), residual_epochs=inputs["residual_epochs"],
+        residual_overrides=inputs["residual_overrides"], eval_episodes=inputs["eval_episodes"],
+        eval_max_steps=inputs["eval_max_steps"], human=HumanModel(**human), rounds=rounds,
+        human_from=inputs["human_from"], residual_seeds=residual_seeds)
 
 
 def round_dir(out: str | Path, r: int) -> Path:
