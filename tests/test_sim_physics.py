@@ -111,6 +111,49 @@ def test_penetration_stays_well_below_the_clearance(task):
     assert out["max_penetration_m"] < 0.25 * get_task(task).clearance_m  # < 25 um for a 100 um clearance
 
 
+def _pushed_into_the_wall(task, disableflags: int, pen_m: float = 1e-7) -> list[float]:
+    """Tip heights [mm] at which a round pin touching the left wall of hole 0 (``pen_m`` into it), swept from
+    above the top face to 8 mm deep, gets a socket contact whose normal pushes it *into* the wall. The socket's
+    own boxes and the task's pin, with the collision flags ``disableflags`` (a bare model: exact placement)."""
+    import mujoco
+
+    from terdagger.sim.scene import socket_boxes
+
+    spec = mujoco.MjSpec()
+    for i, b in enumerate(socket_boxes(task)):
+        spec.worldbody.add_geom(name=f"socket_{i}", type=mujoco.mjtGeom.mjGEOM_BOX, size=b.half, pos=b.pos,
+                                quat=b.quat, margin=0.0, gap=0.0)
+    pin = spec.worldbody.add_body(name="pin")
+    pin.add_freejoint()
+    r, half = 0.5 * (task.holes[0].size_m[0] - task.clearance_m), 0.5 * task.plug_length_m
+    pin.add_geom(name="pin", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[r, half, 0], pos=[0, 0, half], margin=0.0, gap=0.0)
+    m = spec.compile()
+    m.opt.disableflags = disableflags
+    d = mujoco.MjData(m)
+    wall_x = task.holes[0].center_m[0] - 0.5 * task.holes[0].size_m[0]  # the left face of the hole's polygon
+    bad = []
+    for tip_mm in np.arange(0.5, -8.0, -0.02):
+        d.qpos[:7] = [wall_x + r - pen_m, task.holes[0].center_m[1], 1e-3 * tip_mm, 1, 0, 0, 0]
+        mujoco.mj_forward(m, d)
+        for c in d.contact[:d.ncon]:
+            n = c.frame[:3] * (1.0 if m.geom(c.geom1).name == "pin" else -1.0)  # from the pin to the socket
+            if n[0] > 0.5:  # the socket sits on the hole's side of the pin: it shoves the pin into the wall
+                bad.append(round(float(tip_mm), 2))
+    return bad
+
+
+def test_a_pin_sliding_down_the_wall_is_never_pushed_into_it():
+    """The default collider gives every contact of a pin on the wall a normal out of the wall at every height,
+    the chamfer's seam included; MuJoCo's native CCD (``native_ccd=True``, the collider of every two_pin run up
+    to session 14) does not, which pinched aligned pins a few mm deep (spurious jams)."""
+    from terdagger.sim.scene import build_model
+
+    task = get_task("two_pin")
+    assert _pushed_into_the_wall(task, int(build_model(task).opt.disableflags)) == []
+    native = _pushed_into_the_wall(task, int(build_model(task, native_ccd=True).opt.disableflags))
+    assert len(native) > 10 and max(native) < -3.0  # the seam at 1 mm depth, the pin's side across it
+
+
 def test_capture_range_inside_succeeds_and_beyond_jams(usb_env):
     env = usb_env
     task = env.task

@@ -60,6 +60,7 @@ class InsertionEnv(gym.Env):
         realism: Realism | None = None,
         gains: ImpedanceGains | None = None,
         joint_friction: bool = False,
+        native_ccd: bool = False,
         max_steps: int | None = None,
         render_mode: str | None = None,
     ) -> None:
@@ -73,7 +74,7 @@ class InsertionEnv(gym.Env):
         self.max_steps = self.task.max_steps if max_steps is None else int(max_steps)
         self.gains = gains or ImpedanceGains.isotropic()
         self.render_mode = render_mode
-        self.model = build_model(self.task, joint_friction=joint_friction)
+        self.model = build_model(self.task, joint_friction=joint_friction, native_ccd=native_ccd)
         self.q_start = np.array(_start_q(self.task))
         self.robot = SimRobot(
             self.model, self.gains, workspace_limits(self.task), filter_hz=self.realism.torque_filter_hz,

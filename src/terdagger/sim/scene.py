@@ -191,18 +191,28 @@ def plug_tip_z_hand(task: TaskSpec) -> float:
     return HAND_MOUNT_Z_M + 2 * task.carrier_half_m[2] + task.plug_length_m
 
 
-def build_model(task: TaskSpec, joint_friction: bool = False) -> mujoco.MjModel:
+def build_model(task: TaskSpec, joint_friction: bool = False, native_ccd: bool = False) -> mujoco.MjModel:
     """Compile the cell for ``task``.
 
     ``joint_friction=False`` (default) zeroes the identified joint frictionloss: the real FR3 is torque
     controlled at link side with joint torque sensors, which compensates most of it, whereas an uncompensated
     1.1 Nm frictionloss biases a J^T impedance controller by ~2 mm (NOTES.md). Damping and armature stay.
+
+    ``native_ccd=False`` (default) collides the round pins (cylinders) with the socket's boxes through libccd
+    (``mjDSBL_NATIVECCD``) instead of MuJoCo 4.0.1's native CCD: with the native one, a pin sliding down a hole
+    wall at the clearance (~0.1 um into it) meets the corner where the 45-degree chamfer slab sits on the wall
+    with a contact whose normal points *into* the wall, so wall and slab pinch the pin (20-30 N, a spurious jam
+    of an aligned plug a few mm deep; tests/test_sim_physics.py sweeps it). Only convex pairs without a
+    dedicated collider change: the usb plug (boxes) is bit-identical either way. Every two_pin result up to session 14
+    used the native CCD (results/cpu/rerun/README.md, "Session 15").
     """
     assets = fr3_asset_dir()
     spec = mujoco.MjSpec.from_file(str(assets / "fr3.xml"))
     spec.meshdir = str(assets / "meshes")
     spec.option.timestep = 0.001
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    if not native_ccd:
+        spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_NATIVECCD)
     spec.visual.global_.offwidth = 1280  # two 640-wide cameras side by side
     spec.visual.global_.offheight = 480
     spec.visual.quality.shadowsize = 0
