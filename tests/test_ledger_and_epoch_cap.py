@@ -8,7 +8,7 @@ import multiprocessing as mp
 import numpy as np
 import pytest
 
-from terdagger.experiments.reproduce import Ledger
+from terdagger.experiments.reproduce import Ledger, check_simulator
 from terdagger.training.config import make_train_config
 from terdagger.training.loop import _epoch_plan
 
@@ -40,6 +40,27 @@ def test_a_finished_stage_is_skipped_and_not_rerun(tmp_path):
     assert Ledger(path).run("a", lambda: calls.append(2) or "other") == "out"
     assert calls == [1]
     assert set(Ledger(path).seconds()) == {"a"}
+
+
+def test_a_work_folder_from_another_simulator_is_refused(tmp_path):
+    """A fresh folder records the simulator; a ledger from before it was recorded (native CCD for the pins) or
+    with another recorded simulator is refused, not mixed with new cells."""
+    from terdagger.sim.scene import SIMULATOR
+
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    check_simulator(fresh)
+    assert json.loads((fresh / "simulator.json").read_text()) == SIMULATOR
+    Ledger(fresh / "stages.json").run("a", lambda: "out")
+    check_simulator(fresh)  # the same simulator: goes on
+    legacy = tmp_path / "legacy"
+    legacy.mkdir()
+    Ledger(legacy / "stages.json").run("a", lambda: "out")
+    with pytest.raises(SystemExit, match="native_ccd"):
+        check_simulator(legacy)
+    (fresh / "simulator.json").write_text(json.dumps({"pin_collider": "other"}))
+    with pytest.raises(SystemExit, match="new --work"):
+        check_simulator(fresh)
 
 
 class _Plan:

@@ -486,8 +486,10 @@ def _round_inputs(cfg: RoundConfig, residual, stores: list[str]) -> dict:
     """What a round's result depends on (JSON-comparable): a summary with other inputs is not read back."""
     keys = ("task", "policy", "corrections", "profile", "threshold", "n_points", "regions", "residual_epochs",
             "residual_overrides", "eval_episodes", "eval_max_steps", "human_from", "residual_seeds")
+    from terdagger.sim.scene import SIMULATOR  # the collider: a round run on another is not read back
+
     inputs = {k: getattr(cfg, k) for k in keys} | {"human": asdict(cfg.human), "rollout_residual": residual,
-                                                    "previous_stores": list(stores)}
+                                                    "previous_stores": list(stores), "simulator": SIMULATOR}
     return json.loads(json.dumps(inputs, default=str))
 
 

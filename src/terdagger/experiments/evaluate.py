@@ -33,6 +33,7 @@ class EvalResult:
     final_lateral_mm: list[float] = field(default_factory=list)
     final_offset_mm: list[list[float]] = field(default_factory=list)  # the tip's [x, y] in the socket frame
     extra: dict = field(default_factory=dict)
+    simulator: dict = field(default_factory=lambda: _simulator())  # the collider the trials ran on
 
     @property
     def rate(self) -> float:
@@ -47,7 +48,13 @@ class EvalResult:
                 "success": self.success, "terminations": self.terminations, "steps": self.steps,
                 "rate": self.rate, "ci95": list(self.ci95), "residual_clips": self.residual_clips,
                 "final_depth_mm": self.final_depth_mm, "final_lateral_mm": self.final_lateral_mm,
-                "final_offset_mm": self.final_offset_mm, **self.extra}
+                "final_offset_mm": self.final_offset_mm, "simulator": self.simulator, **self.extra}
+
+
+def _simulator() -> dict:
+    from terdagger.sim.scene import SIMULATOR  # lazily, as the env: importing this module needs no MuJoCo
+
+    return dict(SIMULATOR)
 
 
 _CACHE: dict = {}

@@ -143,6 +143,25 @@ class Ledger:
         return {k: v["seconds"] for k, v in self.data.items()}
 
 
+def check_simulator(work: Path) -> None:
+    """Refuse a work folder whose finished stages ran on another simulator (``terdagger.sim.scene.SIMULATOR``,
+    recorded in ``simulator.json`` beside ``stages.json``; a ledger without it is from before it was recorded):
+    its cells would be read back beside new ones. A fresh folder records the current one."""
+    from terdagger.sim.scene import LEGACY_SIMULATOR, SIMULATOR
+
+    path = work / "simulator.json"
+    if path.exists():
+        recorded = json.loads(path.read_text())
+    elif (work / "stages.json").exists() and json.loads((work / "stages.json").read_text()):
+        recorded = LEGACY_SIMULATOR
+    else:
+        path.write_text(json.dumps(SIMULATOR, indent=1))
+        return
+    if recorded != SIMULATOR:
+        raise SystemExit(f"{work} holds stages run on simulator {recorded}, this code simulates {SIMULATOR}: "
+                         "use a new --work (or --report-only to write the old folder's report)")
+
+
 class Claim:
     """A stage chain that one process works on: an exclusive, non-blocking ``flock`` on ``<dir>/<name>.lock``.
 
@@ -213,6 +232,8 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
     res_dir = Path(cfg.results) / cfg.profile
     work.mkdir(parents=True, exist_ok=True)
     res_dir.mkdir(parents=True, exist_ok=True)
+    if not cfg.report_only:
+        check_simulator(work)
     ledger = Ledger(work / "stages.json")
     hw = cfg.image_hw or tuple(policy_config(cfg.profile, "base").image_hw)
     ep = cfg.epochs

@@ -27,6 +27,10 @@ from terdagger.geometry import mat_to_quat, quat_to_mat
 from terdagger.sim.tasks import Hole, TaskSpec
 
 CONTACT_SOLREF = (0.004, 1.0)
+# what a work folder's results depend on beyond the code's inputs (``reproduce`` refuses to mix two): the
+# collider of the round pins (``build_model(native_ccd=...)``); folders from before it was recorded used native CCD
+SIMULATOR = {"pin_collider": "libccd"}
+LEGACY_SIMULATOR = {"pin_collider": "native_ccd"}
 CONTACT_FRICTION = (0.3, 0.005, 0.0001)
 SOCKET_COLLISION_GROUP = 5  # geom group of the socket's collision boxes: never drawn by terdagger.sim.render
 WALL_M = 0.003  # radial thickness of the hole walls beyond the chamfer
