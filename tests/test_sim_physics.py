@@ -154,8 +154,9 @@ def test_a_pin_sliding_down_the_wall_is_never_pushed_into_it():
     assert len(native) > 10 and max(native) < -3.0  # the seam at 1 mm depth, the pin's side across it
 
 
-def test_capture_range_inside_succeeds_and_beyond_jams(usb_env):
-    env = usb_env
+@pytest.mark.parametrize("task_name", ["usb", "two_pin"])
+def test_capture_range_inside_succeeds_and_beyond_jams(task_name, usb_env):
+    env = usb_env if task_name == "usb" else InsertionEnv(task_name, cameras=(), realism=CLEAN)
     task = env.task
     inside = run_scripted_episode(env, seed=2, approach_offset_m=(0.0, 0.7 * task.capture_range_m))
     aligned_fz = abs(inside["final_wrench"][2])
