@@ -3,6 +3,8 @@
 Prints one JSON object as its last line. ``overhead_ratio`` = control_step_us / mj_step_us, both measured
 interleaved in this process from the same in-contact state (plug inserted and pressed against a wall).
 ``rtf_HxW`` = simulated seconds / wall seconds of a full scripted episode with both cameras at 50 Hz.
+``collider_ratio`` = mj_step_us of the default collider (libccd for convex pairs such as the round pins) /
+that of MuJoCo's native CCD (``native_ccd=True``), the same in-contact state, interleaved (usb: ~1, no such pairs).
 Usage: python benchmarks/bench_sim.py [--task usb] [--reps 5] [--steps 1000]
 """
 
@@ -22,8 +24,8 @@ from terdagger.experts import run_scripted_episode  # noqa: E402
 from terdagger.sim import InsertionEnv, Realism
 
 
-def in_contact_state(task: str) -> InsertionEnv:
-    env = InsertionEnv(task, cameras=(), realism=Realism())
+def in_contact_state(task: str, native_ccd: bool = False) -> InsertionEnv:
+    env = InsertionEnv(task, cameras=(), realism=Realism(), native_ccd=native_ccd)
     run_scripted_episode(env, seed=0)
     press = env.target_tcp_pose(0.006)
     press[0] += 0.001  # lean on a wall
@@ -67,12 +69,16 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1000)
     args = ap.parse_args()
     env = in_contact_state(args.task)
+    native = in_contact_state(args.task, native_ccd=True)
     time_steps(env, 200)  # warm-up
-    bare, ctrl, ncon = [], [], 0
+    time_steps(native, 200)
+    bare, ctrl, bare_native, ncon, ncon_native = [], [], [], 0, 0
     for _ in range(args.reps):
         b, c, ncon = time_steps(env, args.steps)
         bare.append(b)
         ctrl.append(c)
+        b_native, _, ncon_native = time_steps(native, args.steps)
+        bare_native.append(b_native)
     mj = statistics.median(bare)
     cs = statistics.median(ctrl)
     res = {
@@ -81,6 +87,9 @@ def main() -> None:
         "mj_step_us": round(mj, 2),
         "control_step_us": round(cs, 2),
         "overhead_ratio": round(cs / mj, 3),
+        "contacts_native_ccd": ncon_native,  # libccd's resting contacts chatter: 0 at some 1 ms steps
+        "mj_step_native_ccd_us": round(statistics.median(bare_native), 2),
+        "collider_ratio": round(mj / statistics.median(bare_native), 3),
         "rtf_120x160": round(rtf(args.task, (120, 160)), 3),
         "rtf_480x640": round(rtf(args.task, (480, 640)), 3),
         "python": platform.python_version(),
