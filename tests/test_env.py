@@ -35,6 +35,14 @@ def test_smoke_every_task(task):
     env.close()
 
 
+def test_the_pins_collider_is_libccd_unless_native_ccd_is_asked_for():
+    import mujoco
+
+    bit = int(mujoco.mjtDisableBit.mjDSBL_NATIVECCD)
+    assert InsertionEnv("two_pin", cameras=()).model.opt.disableflags & bit
+    assert not InsertionEnv("two_pin", cameras=(), native_ccd=True).model.opt.disableflags & bit
+
+
 def test_unknown_task_lists_valid_ones():
     with pytest.raises(ValueError, match="two_pin"):
         InsertionEnv("hdmi")
