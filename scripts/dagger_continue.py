@@ -6,8 +6,8 @@ ROUND_DIR is a finished round r0's folder (``round_<tag>.json`` in it, e.g. ``ru
 rounds r0 + 1 .. R go beside it (``ROUND_DIR/../round_r``), with round r0's recorded inputs (base policy, threshold,
 simulated human, residual overrides such as ``gated_offset_mode``, corrections, trials; ``config_from_summary``).
 Round r0 + 1 rolls out r0's residual (with ``--rollout-seeds``: the mean of it and every ``residual_<tag>_seed*``
-beside it, e.g. from ``dagger_rounds.py --seed``) and trains K residuals (seeds 0..K-1) on the samples of rounds 1..r0 + 1; the rounds after roll out the mean of
-the round before (``terdagger.experiments.dagger.continue_rounds``).
+beside it, e.g. from ``dagger_rounds.py --seed``) and trains K residuals (seeds 0..K-1) on the samples of rounds
+1..r0 + 1; the rounds after roll out the mean of the round before (``terdagger.experiments.dagger.continue_rounds``).
 """
 import argparse
 import json

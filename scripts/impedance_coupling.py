@@ -6,8 +6,8 @@
 The controller (``tau = J^T (K e + D e_dot) + bias``, the paper's) shapes no inertia: a force along z also
 accelerates the TCP along x and y through the off-diagonal terms of the arm's Cartesian inertia. From the
 episode's start the TCP is first brought to and held (3 s) at ``--hold-mm`` above its aligned pose at the socket top
-(``env.target_tcp_pose``; reached at the limited reference speed), then the target steps down by each ``--steps-mm`` with x and y unchanged; the
-script reports the largest |x| and |y| tracking error over the next second [mm], for each reference speed limit
+(``env.target_tcp_pose``; reached at the limited reference speed), then the target steps down by each
+``--steps-mm`` with x and y unchanged; the script reports the largest |x| and |y| tracking error over the next second [mm], for each reference speed limit
 (``SafetyLimits.max_ref_speed_m_s``; 0.3 m/s is the default). Compare with the chamfer's capture range
 (``TaskSpec.capture_range_m``): a plug that reaches the socket that far off laterally jams.
 ``--damping-ratios`` / ``--k-trans`` repeat the 0.3 m/s rows with other gains (``ImpedanceGains.isotropic``:
@@ -77,12 +77,14 @@ def main() -> None:
     rows = [step_response(env, args.seed, 1e-3 * args.hold_mm, 1e-3 * s, v)
             for v in args.ref_speeds for s in args.steps_mm]
     lam = cartesian_inertia_kg(env)  # at the last row's end: held 15 mm above the socket less the last step
+    default = ImpedanceGains.isotropic()  # the rows above
     gain_rows = []
     for zeta in args.damping_ratios:
         for k in args.k_trans:
-            if (zeta, k) == (1.0, 2000.0):
-                continue  # the default gains: the rows above
-            env.gains = ImpedanceGains.isotropic(k_trans=k, damping_ratio=zeta)
+            gains = ImpedanceGains.isotropic(k_trans=k, damping_ratio=zeta)
+            if np.array_equal(gains.stiffness, default.stiffness) and np.array_equal(gains.damping, default.damping):
+                continue
+            env.gains = gains
             gain_rows += [{"damping_ratio": zeta, "k_trans_n_m": k,
                            **step_response(env, args.seed, 1e-3 * args.hold_mm, 1e-3 * s, 0.3)}
                           for s in args.steps_mm]
@@ -90,8 +92,8 @@ def main() -> None:
     print(json.dumps({"task": args.task, "seed": args.seed, "hold_mm": args.hold_mm,
                       "capture_range_mm": round(capture_mm, 3), "rows": rows,
                       "cartesian_inertia_kg": np.round(lam, 3).tolist(),
-                      "damping_ratio_of_default_gains_xyz": np.round(
-                          2.0 * np.sqrt(2000.0) / (2.0 * np.sqrt(2000.0 * np.diag(lam))), 3).tolist(),
+                      "damping_ratio_of_default_gains_xyz": np.round(  # zeta = D / (2 sqrt(K m))
+                          default.damping[:3] / (2.0 * np.sqrt(default.stiffness[:3] * np.diag(lam))), 3).tolist(),
                       "gain_rows": gain_rows}, indent=1))
 
 

@@ -152,7 +152,7 @@ def check_simulator(work: Path) -> None:
     path = work / "simulator.json"
     if path.exists():
         recorded = json.loads(path.read_text())
-    elif (work / "stages.json").exists() and json.loads((work / "stages.json").read_text()):
+    elif Ledger(work / "stages.json").data:
         recorded = LEGACY_SIMULATOR
     else:
         path.write_text(json.dumps(SIMULATOR, indent=1))

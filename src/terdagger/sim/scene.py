@@ -27,11 +27,11 @@ from terdagger.geometry import mat_to_quat, quat_to_mat
 from terdagger.sim.tasks import Hole, TaskSpec
 
 CONTACT_SOLREF = (0.004, 1.0)
+CONTACT_FRICTION = (0.3, 0.005, 0.0001)
 # what a work folder's results depend on beyond the code's inputs (``reproduce`` refuses to mix two): the
 # collider of the round pins (``build_model(native_ccd=...)``); folders from before it was recorded used native CCD
 SIMULATOR = {"pin_collider": "libccd"}
 LEGACY_SIMULATOR = {"pin_collider": "native_ccd"}
-CONTACT_FRICTION = (0.3, 0.005, 0.0001)
 SOCKET_COLLISION_GROUP = 5  # geom group of the socket's collision boxes: never drawn by terdagger.sim.render
 WALL_M = 0.003  # radial thickness of the hole walls beyond the chamfer
 HAND_MOUNT_Z_M = 0.0584  # where the fingers were mounted on the Franka hand, along the hand's z axis
@@ -207,8 +207,8 @@ def build_model(task: TaskSpec, joint_friction: bool = False, native_ccd: bool =
     wall at the clearance (~0.1 um into it) meets the corner where the 45-degree chamfer slab sits on the wall
     with a contact whose normal points *into* the wall, so wall and slab pinch the pin (20-30 N, a spurious jam
     of an aligned plug a few mm deep; tests/test_sim_physics.py sweeps it). Only convex pairs without a
-    dedicated collider change: the usb plug (boxes) is bit-identical either way. Every two_pin result up to session 14
-    used the native CCD (results/cpu/rerun/README.md, "Session 15").
+    dedicated collider change: the usb plug (boxes) is bit-identical either way. Every two_pin result up to
+    session 14 used the native CCD (results/cpu/rerun/README.md, "Session 15").
     """
     assets = fr3_asset_dir()
     spec = mujoco.MjSpec.from_file(str(assets / "fr3.xml"))
