@@ -154,7 +154,7 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     sets = [v for t in tiny for v in ("--set", t)]
     args = ["reproduce", "--tasks", "usb", "--ablation-tasks", "--demos", "2", "--corrections", "1", "--trials", "1",
             "--detect-episodes", "2", "--work", str(tmp_path / "work"), "--results", str(tmp_path / "res"),
-            "--image-size", "48x64", "--max-steps", "12", *sets]
+            "--image-size", "48x64", "--max-steps", "12", "--ter-rounds", "2", *sets]
     for kind in ("act", "filic", "base", "residual", "finetune"):
         args += ["--epochs", f"{kind}=1"]
     run(*args)
@@ -163,7 +163,17 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     assert all(0.0 <= v <= 1.0 for v in summary["table1"]["usb"].values())
     assert 0.0 <= summary["supplementary"]["usb"]["HG-DAgger (aggregated)"] <= 1.0
     assert summary["interventions"]["usb"]["TER-DAgger"]["interventions"] >= 1
-    assert "usb/eval/TER-DAgger" in summary["stage_seconds"]
+    # Table 1's TER-DAgger is the cpu profile's recipe (here 2 rounds, 2 residuals averaged, blended head); the
+    # paper's one-round residual is a supplementary row (and Tables 5 / 6's reference)
+    tag = summary["ter_recipe"]["tag"]
+    assert tag.startswith("r2-s2-") and "gated_offset=true" in tag
+    rounds = summary["ter_rounds"]["usb"]
+    assert [r["round"] for r in rounds] == [1, 2] and len(rounds[1]["residual"]) == 2
+    assert rounds[1]["rollout_residual"] == rounds[0]["residual"]  # round 2 rolled out round 1's pair
+    assert summary["table1"]["usb"]["TER-DAgger"] == rounds[1]["rate"]
+    assert summary["interventions"]["usb"]["TER-DAgger round 2"]["interventions"] >= 1
+    assert 0.0 <= summary["supplementary"]["usb"]["TER-DAgger (paper's recipe)"] <= 1.0
+    assert f"usb/ter/recipe/{tag}" in summary["stage_seconds"] and "usb/eval/TER-DAgger" in summary["stage_seconds"]
     assert summary["training_seconds"]["usb/train/base"] > 0  # one epoch, summed from its metrics.csv
     outcomes = summary["outcomes"]["usb"]["TER-DAgger"]  # every trial ended one way, the residual's clips counted
     assert sum(outcomes[k] for k in ("success", "jam", "timeout", "fault", "policy_fault")) == 1

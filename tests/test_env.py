@@ -141,3 +141,23 @@ def test_freeing_one_env_leaves_another_envs_images_intact():
     obs_b, _ = b.reset(seed=5)
     for cam in ("front", "wrist"):
         np.testing.assert_array_equal(obs_b[cam], obs_a[cam])
+
+
+def test_usb_is_bit_identical_under_either_collider():
+    """The usb plug and socket are boxes (MuJoCo's dedicated box-box collider), so the CCD flag cannot change
+    them: a demonstration that slides into the socket along its walls (1 mm off, inside the chamfer) and one
+    that jams on its rim (1.5 mm off) give the same states to the last bit. This is what lets a libccd reproduction reuse usb stages
+    run before the flag (``scripts/import_stages.py``)."""
+    from terdagger.experts.scripted import run_scripted_episode
+
+    for offset, ending in (((0.001, 0.0), "success"), ((0.0015, 0.0), "jam")):
+        traces = []
+        for native in (False, True):
+            env = InsertionEnv("usb", cameras=(), native_ccd=native)
+            qpos = []
+            info = run_scripted_episode(env, seed=3, approach_offset_m=offset,
+                                        on_step=lambda *a, e=env: qpos.append(e.robot.data.qpos.copy()))
+            traces.append((np.array(qpos), info["termination"]))
+            env.close()
+        np.testing.assert_array_equal(traces[0][0], traces[1][0])
+        assert traces[0][1] == traces[1][1] == ending

@@ -44,23 +44,25 @@ def test_a_finished_stage_is_skipped_and_not_rerun(tmp_path):
 
 def test_a_work_folder_from_another_simulator_is_refused(tmp_path):
     """A fresh folder records the simulator; a ledger from before it was recorded (native CCD for the pins) or
-    with another recorded simulator is refused, not mixed with new cells."""
+    with another recorded simulator is refused for a task with round pins, not mixed with new cells. usb (boxes
+    only, bit-identical under either collider) goes on in the old folder."""
     from terdagger.sim.scene import SIMULATOR
 
     fresh = tmp_path / "fresh"
     fresh.mkdir()
-    check_simulator(fresh)
+    check_simulator(fresh, ["two_pin"])
     assert json.loads((fresh / "simulator.json").read_text()) == SIMULATOR
     Ledger(fresh / "stages.json").run("a", lambda: "out")
-    check_simulator(fresh)  # the same simulator: goes on
+    check_simulator(fresh, ["usb", "two_pin"])  # the same simulator: goes on
     legacy = tmp_path / "legacy"
     legacy.mkdir()
     Ledger(legacy / "stages.json").run("a", lambda: "out")
-    with pytest.raises(SystemExit, match="native_ccd"):
-        check_simulator(legacy)
+    with pytest.raises(SystemExit, match="two_pin stages run on simulator .*native_ccd"):
+        check_simulator(legacy, ["usb", "two_pin"])
+    check_simulator(legacy, ["usb"])
     (fresh / "simulator.json").write_text(json.dumps({"pin_collider": "other"}))
     with pytest.raises(SystemExit, match="new --work"):
-        check_simulator(fresh)
+        check_simulator(fresh, ["three_pin"])
 
 
 class _Plan:
@@ -146,3 +148,20 @@ def test_a_claim_held_by_another_process_is_skipped_and_freed_when_it_ends(tmp_p
     assert p.exitcode == 0
     with Claim(tmp_path, "two_pin-n20_pre-post") as c:
         assert c.held  # released with its process
+
+
+def test_import_stages_moves_usb_but_not_two_pin_across_colliders(tmp_path):
+    from terdagger.experiments.reproduce import import_stages
+
+    legacy, fresh = tmp_path / "legacy", tmp_path / "fresh"
+    legacy.mkdir(), fresh.mkdir()
+    for name in ("usb/demos", "usb/train/base", "two_pin/demos"):
+        Ledger(legacy / "stages.json").record(name, f"{name}.out", 1.0)
+    check_simulator(fresh, [])  # records this code's simulator
+    Ledger(fresh / "stages.json").record("usb/demos", "mine", 2.0)
+    assert import_stages(legacy, fresh, "usb") == ["usb/train/base"]  # what fresh has stays its own
+    data = Ledger(fresh / "stages.json").data
+    assert data["usb/demos"]["output"] == "mine" and data["usb/train/base"]["output"] == "usb/train/base.out"
+    with pytest.raises(ValueError, match="two_pin's stages .* must run again"):
+        import_stages(legacy, fresh, "two_pin")
+    assert "two_pin/demos" not in Ledger(fresh / "stages.json").data

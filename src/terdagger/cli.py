@@ -103,7 +103,9 @@ def _cmd_dagger(args) -> int:
 
 
 def _cmd_reproduce(args) -> int:
-    from terdagger.experiments.reproduce import ReproduceConfig, reproduce
+    from dataclasses import replace
+
+    from terdagger.experiments.reproduce import TER_RECIPES, ReproduceConfig, reproduce
 
     _task_list(list(args.tasks) + list(args.ablation_tasks))
     epochs = {k: int(v) for k, v in (args.epochs or [])}
@@ -113,12 +115,19 @@ def _cmd_reproduce(args) -> int:
         if not field:
             raise ValueError(f"--set needs TYPE.KEY=VALUE (TYPE in act, filic, base, residual), got {key!r}")
         overrides.setdefault(kind, {})[field] = value
+    recipe = TER_RECIPES[args.ter_recipe or args.profile]
+    if args.ter_rounds is not None:
+        recipe = replace(recipe, rounds=args.ter_rounds)
+    if args.ter_seeds is not None:
+        recipe = replace(recipe, residual_seeds=args.ter_seeds)
+    if args.ter_set is not None:
+        recipe = replace(recipe, overrides=tuple((k, v) for k, v in args.ter_set if k))  # --ter-set '=' clears
     reproduce(ReproduceConfig(tuple(args.tasks), args.profile, str(args.work), str(args.results), args.demos,
                               args.corrections, args.trials, args.detect_episodes, tuple(args.ablation_tasks),
                               workers=args.workers, backend=args.backend, image_hw=args.image_size, epochs=epochs,
                               overrides=overrides, max_steps=args.max_steps, videos=not args.no_videos,
                               report_only=args.report_only, part=args.part,
-                              methods=tuple(args.methods) if args.methods else None))
+                              methods=tuple(args.methods) if args.methods else None, ter_recipe=recipe))
     return 0
 
 
@@ -275,6 +284,14 @@ def build_parser(full_train: bool = True) -> argparse.ArgumentParser:
                     help="run only these methods' stages (and the shared ones they need); read every other cell "
                          "from the ledger, e.g. --methods Retrain to rerun one baseline. Names: Base, ACT, FILIC, "
                          "HG-DAgger, Retrain, Finetune, TER-DAgger, 'HG-DAgger (aggregated)'. No Table 5 / 6 variant runs")
+    rp.add_argument("--ter-recipe", choices=["cpu", "paper"], default=None,
+                    help="Table 1's TER-DAgger recipe (default: the profile's). paper: one DAgger round, one residual "
+                         "with the paper's head; cpu: 3 rounds, 2 residuals averaged per round, the blended "
+                         "gated-offset head (what met the paper's numbers with the cpu profile's small models)")
+    rp.add_argument("--ter-rounds", type=int, default=None, help="DAgger rounds of the recipe")
+    rp.add_argument("--ter-seeds", type=int, default=None, help="residuals (training seeds) averaged per round")
+    rp.add_argument("--ter-set", action="append", type=_key_value, default=None, metavar="KEY=VALUE",
+                    help="the recipe's residual config overrides (replace the recipe's; '=' alone: none)")
     rp.add_argument("--report-only", action="store_true",
                     help="run nothing: write the report from the stages finished so far (e.g. while a run goes on)")
     rp.set_defaults(func=_cmd_reproduce)

@@ -192,7 +192,8 @@ def collect_corrections(cfg: CollectConfig, progress=None, runner=None, env=None
                 progress()
         _log_line(log_path, rec)
         seed += 1
-    return store
+    store.close()  # give up the writer's lock: the next round (or stage) in this process may append to it
+    return EpisodeStore.open(cfg.out)
 
 
 def rollout_stats(corrections_path: str | Path) -> dict:
@@ -416,6 +417,12 @@ class RoundConfig:
     # round out with) their mean, a ResidualEnsemble (not in the paper: one residual's closed-loop success
     # varies with its training seed far more than its loss does)
     residual_seeds: int = 1
+    # round 1's corrections collected elsewhere with this config's threshold and human (a reproduction's
+    # ``ter/corrections`` stage): round 1 reads (and completes) that store instead of collecting into ``out``
+    round1_corrections: str | None = None
+    backend: str = "process"  # of the evaluation rollouts (terdagger.experiments.parallel)
+    threads: int = 0  # torch threads of the residual training (0: torch's default)
+    train_progress: bool = True  # the training's progress bar (off in a reproduction's log)
 
     def __post_init__(self) -> None:
         if self.rounds < 1:
@@ -490,6 +497,8 @@ def _round_inputs(cfg: RoundConfig, residual, stores: list[str]) -> dict:
 
     inputs = {k: getattr(cfg, k) for k in keys} | {"human": asdict(cfg.human), "rollout_residual": residual,
                                                     "previous_stores": list(stores), "simulator": SIMULATOR}
+    if cfg.round1_corrections is not None:  # (absent otherwise: summaries from before it existed stay valid)
+        inputs["round1_corrections"] = cfg.round1_corrections
     return json.loads(json.dumps(inputs, default=str))
 
 
@@ -527,7 +536,7 @@ def _one_round(cfg: RoundConfig, r: int, residual: str | list[str] | None, store
     times: dict[str, float] = {}
     t0 = time.perf_counter()
     with Progress(console=console) as prog:
-        corr_path = out / "corrections.zarr"
+        corr_path = Path(cfg.round1_corrections) if r == 1 and cfg.round1_corrections else out / "corrections.zarr"
         bar = prog.add_task(f"round {r} corrections {cfg.task}", total=cfg.corrections)
         existing = len(EpisodeStore.open(corr_path)) if corr_path.exists() else 0
         prog.update(bar, completed=existing)
@@ -544,7 +553,8 @@ def _one_round(cfg: RoundConfig, r: int, residual: str | list[str] | None, store
     t0 = time.perf_counter()
     data = [*stores, str(res_store)]
     ckpts = [str(train_or_resume(cfg.profile, "residual", data, out / (f"residual_{tag}" + (f"_seed{k}" if k else "")),
-                                 epochs=cfg.residual_epochs, overrides=cfg.residual_overrides, seed=k))
+                                 epochs=cfg.residual_epochs, overrides=cfg.residual_overrides, seed=k,
+                                 threads=cfg.threads, progress=cfg.train_progress))
              for k in range(cfg.residual_seeds)]
     res_ckpt = ckpts[0] if len(ckpts) == 1 else ckpts
     times["residual_train_s"] = time.perf_counter() - t0
@@ -552,7 +562,7 @@ def _one_round(cfg: RoundConfig, r: int, residual: str | list[str] | None, store
     with Progress(console=console) as prog:
         bar = prog.add_task(f"round {r}: evaluate base + residual ({cfg.task})", total=cfg.eval_episodes)
         ev = evaluate_policy(cfg.task, cfg.policy, res_ckpt, cfg.eval_episodes, workers=cfg.workers,
-                             progress=lambda: prog.advance(bar), max_steps=cfg.eval_max_steps)
+                             progress=lambda: prog.advance(bar), max_steps=cfg.eval_max_steps, backend=cfg.backend)
     times["eval_s"] = time.perf_counter() - t0
     summary = {"task": cfg.task, "round": r, "policy": cfg.policy, "rollout_residual": residual,
                "residual": res_ckpt, "residual_store": str(res_store), "residual_data": data,

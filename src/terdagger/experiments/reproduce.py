@@ -58,6 +58,49 @@ PAPER = {
 
 
 @dataclass(frozen=True)
+class TerRecipe:
+    """How Table 1's TER-DAgger residual is made from the reproduction's base policy and first 50 corrections:
+    ``rounds`` DAgger rounds (round r >= 2 rolls out base + round r-1's residual, collects 50 new corrections
+    and trains on every round's samples), ``residual_seeds`` residuals per round averaged (a
+    ``ResidualEnsemble``), and residual config ``overrides``. The paper's recipe is one round, one residual,
+    the paper's residual head; it stays the Table 5 / 6 reference either way."""
+
+    rounds: int = 1
+    residual_seeds: int = 1
+    overrides: tuple[tuple[str, str], ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.rounds < 1 or self.residual_seeds < 1:
+            raise ValueError(f"a TER-DAgger recipe needs rounds >= 1 and residual_seeds >= 1, got {self}")
+
+    @property
+    def is_paper(self) -> bool:
+        return self == TerRecipe()
+
+    def tag(self) -> str:
+        """Names its stage and folder, e.g. ``r3-s2-aux_offset_anchor=current-...``."""
+        return "-".join([f"r{self.rounds}", f"s{self.residual_seeds}", *(f"{k}={v}" for k, v in sorted(self.overrides))])
+
+    def describe(self, corrections: int = 50) -> str:
+        if self.is_paper:
+            return f"the paper's: one DAgger round of {corrections} corrections, one residual"
+        sets = ", ".join(f"{k}={v}" for k, v in sorted(self.overrides)) or "the paper's residual head"
+        return (f"{self.rounds} DAgger round(s) of {corrections} corrections each (round 1: the base policy's "
+                f"corrections, shared with every method), per round the mean of {self.residual_seeds} residual(s) "
+                f"trained with seeds 0..{self.residual_seeds - 1}; residual config: {sets}")
+
+
+# the blended gated-offset residual (results/cpu/rerun/README.md, sessions 13-15): a gate blends the absolute
+# pose the head predicts with the offset it predicts from the current pose
+BLENDED_RESIDUAL = (("aux_offset_weight", "1.0"), ("gated_offset", "true"), ("aux_offset_anchor", "current"),
+                    ("gated_offset_mode", "replace"))
+# per profile. cpu: the one recipe that met the paper's TER-DAgger numbers with this profile's small models on
+# both tasks and both trial-seed sets (session 15: usb 96 %, two_pin 98 %); the paper's recipe measured 38 / 4 %
+TER_RECIPES = {"paper": TerRecipe(), "cpu": TerRecipe(rounds=3, residual_seeds=2, overrides=BLENDED_RESIDUAL)}
+TER_PAPER_RECIPE = "TER-DAgger (paper's recipe)"  # the one-round residual's row when Table 1 uses another recipe
+
+
+@dataclass(frozen=True)
 class ReproduceConfig:
     tasks: tuple[str, ...] = ("usb", "two_pin")
     profile: str = "cpu"
@@ -83,6 +126,11 @@ class ReproduceConfig:
     # corrections); every other cell is read from the ledger as it stands. None: every method. E.g. ("Retrain",)
     # reruns one baseline without touching the rest. The Table 5 / 6 variants run only when this is None.
     methods: tuple[str, ...] | None = None
+    ter_recipe: TerRecipe | None = None  # Table 1's TER-DAgger; None: the profile's (TER_RECIPES)
+
+    @property
+    def recipe(self) -> TerRecipe:
+        return self.ter_recipe if self.ter_recipe is not None else TER_RECIPES[self.profile]
 
     def __post_init__(self) -> None:
         if self.part not in PARTS:
@@ -143,23 +191,52 @@ class Ledger:
         return {k: v["seconds"] for k, v in self.data.items()}
 
 
-def check_simulator(work: Path) -> None:
-    """Refuse a work folder whose finished stages ran on another simulator (``terdagger.sim.scene.SIMULATOR``,
-    recorded in ``simulator.json`` beside ``stages.json``; a ledger without it is from before it was recorded):
-    its cells would be read back beside new ones. A fresh folder records the current one."""
-    from terdagger.sim.scene import LEGACY_SIMULATOR, SIMULATOR
+def recorded_simulator(work: Path) -> dict | None:
+    """The simulator a work folder's stages ran on: ``simulator.json`` beside ``stages.json``; a ledger without
+    it is from before it was recorded (``LEGACY_SIMULATOR``); None for a folder with no stage yet."""
+    from terdagger.sim.scene import LEGACY_SIMULATOR
 
     path = work / "simulator.json"
     if path.exists():
-        recorded = json.loads(path.read_text())
-    elif Ledger(work / "stages.json").data:
-        recorded = LEGACY_SIMULATOR
-    else:
-        path.write_text(json.dumps(SIMULATOR, indent=1))
+        return json.loads(path.read_text())
+    return LEGACY_SIMULATOR if Ledger(work / "stages.json").data else None
+
+
+def check_simulator(work: Path, tasks=()) -> None:
+    """Refuse a work folder whose finished stages of ``tasks`` ran on another simulator than this code's
+    (``terdagger.sim.scene.SIMULATOR``, as far as each task depends on it: ``simulator_for``): its cells would
+    be read back beside new ones. A fresh folder records the current one."""
+    from terdagger.sim.scene import SIMULATOR, simulator_for
+
+    recorded = recorded_simulator(work)
+    if recorded is None:
+        (work / "simulator.json").write_text(json.dumps(SIMULATOR, indent=1))
         return
-    if recorded != SIMULATOR:
-        raise SystemExit(f"{work} holds stages run on simulator {recorded}, this code simulates {SIMULATOR}: "
-                         "use a new --work (or --report-only to write the old folder's report)")
+    for task in tasks:
+        if simulator_for(task, recorded) != simulator_for(task, SIMULATOR):
+            raise SystemExit(f"{work} holds {task} stages run on simulator {recorded}, this code simulates "
+                             f"{SIMULATOR}: use a new --work (or --report-only to write the old folder's report)")
+
+
+def import_stages(src: Path, dst: Path, task: str) -> list[str]:
+    """Copy ``task``'s finished stages from the work folder ``src`` into ``dst``'s ledger (those ``dst`` lacks),
+    so a reproduction in ``dst`` goes on from them instead of running them again. Refused unless both folders'
+    simulators agree as far as ``task`` depends on them (``simulator_for``: e.g. usb's stages from a native-CCD
+    folder in a libccd one). The outputs keep pointing into ``src``: keep it. Returns the imported names."""
+    from terdagger.sim.scene import SIMULATOR, simulator_for
+
+    src_sim, dst_sim = recorded_simulator(src), recorded_simulator(dst) or SIMULATOR
+    if src_sim is None:
+        raise ValueError(f"{src} has no finished stage")
+    if simulator_for(task, src_sim) != simulator_for(task, dst_sim):
+        raise ValueError(f"{task}'s stages in {src} ran on simulator {src_sim}, {dst} is {dst_sim}: "
+                         f"{task} depends on the difference, its stages must run again")
+    check_simulator(dst, [task])  # records dst's simulator when it is fresh
+    source, target = Ledger(src / "stages.json"), Ledger(dst / "stages.json")
+    names = [k for k in source.data if k.startswith(f"{task}/") and k not in target.data]
+    for name in names:
+        target.record(name, source.data[name]["output"], source.data[name]["seconds"])
+    return names
 
 
 class Claim:
@@ -233,7 +310,7 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     res_dir.mkdir(parents=True, exist_ok=True)
     if not cfg.report_only:
-        check_simulator(work)
+        check_simulator(work, cfg.tasks)
     ledger = Ledger(work / "stages.json")
     hw = cfg.image_hw or tuple(policy_config(cfg.profile, "base").image_hw)
     ep = cfg.epochs
@@ -261,17 +338,18 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
         return r.to_json()
 
     summary: dict = {"profile": cfg.profile, "table1": {}, "table4": {}, "table5": {}, "table6": {}, "detection": {},
-                     "interventions": {}, "paper": PAPER, "human_from": DEFAULT_HUMAN_FROM}
+                     "interventions": {}, "paper": PAPER, "human_from": DEFAULT_HUMAN_FROM,
+                     "ter_recipe": {"tag": cfg.recipe.tag(), "description": cfg.recipe.describe(cfg.corrections)}}
     for task in cfg.tasks:
         T = work / task
         console.rule(f"{task}")
         runs: dict[str, tuple] = {}
         evals: dict[str, dict | None] = {}
 
-        def evaluated(method, policy, residual=None):
+        def evaluated(method, policy, residual=None, name=None, want=None):
             runs[method] = (policy, residual)
-            evals[method] = stage(f"{task}/eval/{method}", lambda: evaluate(task, policy, residual),
-                                  elsewhere=not wanted(method))
+            evals[method] = stage(name or f"{task}/eval/{method}", lambda: evaluate(task, policy, residual),
+                                  elsewhere=not wanted(want or method))
 
         # the base policy, the detector and TER-DAgger: the paper's headline first
         demos = stage(f"{task}/demos", lambda: str(collect(task, cfg.demos, T / "demos.zarr", "base", hw).path))
@@ -294,9 +372,18 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
                 build_residual_store(corr, T / "ter" / f"residual_{tag}.zarr", n, regions).path), elsewhere)
             return stage(f"{task}/ter/train/{tag}", lambda: train("residual", [store], T / "ter" / tag), elsewhere)
 
+        recipe = cfg.recipe
+        if not recipe.is_paper:  # Table 1's TER-DAgger: the profile's recipe, DAgger rounds from these corrections
+            ter = stage(f"{task}/ter/recipe/{recipe.tag()}", lambda: _ter_rounds(
+                cfg, recipe, task, ckpt["base"], corr, threshold, T / "ter" / f"recipe_{recipe.tag()}", console),
+                elsewhere=not wanted("TER-DAgger"))
+            runs["TER-DAgger"], evals["TER-DAgger"] = (ckpt["base"], ter and ter["residual"]), ter
         full = residual(FULL, 20, elsewhere=not wanted("TER-DAgger"))
         evaluated("Base", ckpt["base"])
-        evaluated("TER-DAgger", ckpt["base"], full)
+        # the paper's recipe (one round, one residual): Table 1's row under it, else a supplementary row; and
+        # the reference of Tables 5 and 6 either way
+        paper_row = "TER-DAgger" if recipe.is_paper else TER_PAPER_RECIPE
+        evaluated(paper_row, ckpt["base"], full, name=f"{task}/eval/TER-DAgger", want="TER-DAgger")
         # the baselines trained on the 100 demonstrations
         for kind, method in (("act", "ACT"), ("filic", "FILIC")):
             ckpt[kind] = stage(f"{task}/train/{kind}", lambda k=kind: train(k, [demos], T / k), not wanted(method))
@@ -344,16 +431,22 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
 
         summary["table1"][task] = {m: rate(m) for m in METHODS}
         summary["table4"][task] = {"ACT": rate("ACT"), "Base": rate("Base")}
-        summary.setdefault("supplementary", {})[task] = {m: rate(m) for m in SUPPLEMENTARY}
+        summary.setdefault("supplementary", {})[task] = {m: rate(m) for m in SUPPLEMENTARY
+                                                         + (() if recipe.is_paper else (TER_PAPER_RECIPE,))}
         if task in cfg.ablation_tasks:
             t5 = {"Base Policy": rate("Base")}
             for regions, name in SUBSET_NAMES.items():
-                t5[name] = rate("TER-DAgger" if len(regions) == 4 else f"TER[{_subset_tag(regions)},N=20]")
+                t5[name] = rate(paper_row if len(regions) == 4 else f"TER[{_subset_tag(regions)},N=20]")
             summary["table5"][task] = t5
-            summary["table6"][task] = {n: rate("TER-DAgger" if n == 20 else f"TER[{_subset_tag(FULL)},N={n}]")
+            summary["table6"][task] = {n: rate(paper_row if n == 20 else f"TER[{_subset_tag(FULL)},N={n}]")
                                        for n in cfg.n_points}
         summary["interventions"][task] = {m: rollout_stats(c) for m, c in (("TER-DAgger", corr), ("HG-DAgger", hg_corr))
                                           if c is not None}
+        if not recipe.is_paper:
+            ter = evals.get("TER-DAgger")
+            summary.setdefault("ter_rounds", {})[task] = None if ter is None else ter["rounds"]
+            for rnd in (ter or {}).get("rounds", [])[1:]:  # round 1's corrections are the row above
+                summary["interventions"][task][f"TER-DAgger round {rnd['round']}"] = rnd["interventions"]
         summary.setdefault("outcomes", {})[task] = {m: _outcomes(e) for m, e in evals.items() if e is not None}
         summary.setdefault("ci95", {})[task] = {m: e["ci95"] for m, e in evals.items() if e is not None}
         summary.setdefault("seeds", {})[task] = {m: [e["seeds"][0], e["seeds"][-1]] for m, e in evals.items()
@@ -369,6 +462,29 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
     (res_dir / "report.md").write_text(report_markdown(summary, res_dir))
     console.print(f"report: {res_dir / 'report.md'}" + ("" if summary["complete"] else " (partial: rerun to continue)"))
     return summary
+
+
+def _ter_rounds(cfg: ReproduceConfig, recipe: TerRecipe, task: str, base: str, corrections: str, threshold,
+                out: Path, console) -> dict:
+    """Table 1's TER-DAgger under ``recipe``: its DAgger rounds (``terdagger.experiments.dagger``, resumable
+    round by round) from the reproduction's base policy and first corrections. Returns the last round's
+    evaluation, its residual checkpoint(s) and every round's rate, interventions and stage times."""
+    from terdagger.experiments.dagger import RoundConfig, round_dir, run_round, summary_name
+
+    overrides = {**cfg.overrides.get("residual", {}), **dict(recipe.overrides)} or None
+    rc = RoundConfig(task, base, str(out), corrections=cfg.corrections, profile=cfg.profile, threshold=threshold,
+                     residual_epochs=cfg.epochs.get("residual"), residual_overrides=overrides,
+                     eval_episodes=cfg.trials, eval_max_steps=cfg.max_steps, workers=cfg.workers,
+                     rounds=recipe.rounds, residual_seeds=recipe.residual_seeds, round1_corrections=corrections,
+                     backend=cfg.backend, threads=cfg.threads, train_progress=False)
+    last = run_round(rc, console)
+    rounds = []
+    for r in range(1, recipe.rounds + 1):
+        s = json.loads((round_dir(out, r) / summary_name()).read_text())
+        rounds.append({"round": r, "rate": s["success_rate"], "ci95": s["ci95"], "rollout_residual": s["rollout_residual"],
+                       "residual": s["residual"], "interventions": s["interventions"],
+                       "stage_seconds": s["stage_seconds"]})
+    return last["eval"] | {"recipe": recipe.tag(), "residual": last["residual"], "rounds": rounds}
 
 
 def _training_seconds(stages: dict) -> dict[str, float]:
@@ -506,12 +622,31 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
         for t in tasks:
             cells.append(_with_ci(summary, t, m) + _paper(summary["paper"]["table1"].get(t, {}).get(m)))
         L.append(f"| {m} | " + " | ".join(cells) + " |")
+    recipe = summary.get("ter_recipe")  # (absent from summaries written before recipes existed: the paper's)
+    if recipe:
+        L += ["", f"TER-DAgger's recipe (`{recipe['tag']}`): {recipe['description']}."]
     L += ["", "![Table 1](table1.png)", "", "## Supplementary rows", "",
           f"{HG_AGGREGATED}: the HG-DAgger takeovers added to the 100 demonstrations (Kelly et al.'s aggregation), "
           "the base policy fine-tuned on both with HG-DAgger's epochs; Table 1's HG-DAgger fine-tunes on the takeovers "
-          "alone, as the paper describes it.", "", "| method | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
-    for m in SUPPLEMENTARY:
+          "alone, as the paper describes it."]
+    extra = list(dict.fromkeys(m for t in tasks for m in summary.get("supplementary", {}).get(t, SUPPLEMENTARY)))
+    if TER_PAPER_RECIPE in extra:
+        L += ["", f"{TER_PAPER_RECIPE}: one DAgger round, one residual with the paper's head, on the same base policy "
+              "and first corrections; Tables 5 and 6 vary this one."]
+    L += ["", "| method | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
+    for m in extra:
         L.append(f"| {m} | " + " | ".join(_with_ci(summary, t, m) for t in tasks) + " |")
+    rounds = {t: r for t, r in summary.get("ter_rounds", {}).items() if r}
+    if rounds:
+        L += ["", "## TER-DAgger's rounds", "", "Success of base + that round's residual(s) over the evaluation "
+              "trials; round r >= 2 was collected by rolling out round r-1's.", "",
+              "| task | round | success | interventions | false alarms | rollouts |", "|---|---|---|---|---|---|"]
+        for t, rs in rounds.items():
+            for r in rs:
+                st = r["interventions"]
+                L.append(f"| {t} | {r['round']} | {100 * r['rate']:.0f} % [{100 * r['ci95'][0]:.0f}, "
+                         f"{100 * r['ci95'][1]:.0f}] | {st['interventions']} | {st['oracle_false_alarms']} | "
+                         f"{st['rollouts']} |")
     L += ["", "## Table 4", "", "| method | " + " | ".join(tasks) + " |",
           "|---|" + "---|" * len(tasks)]
     for m in ("ACT", "Base"):

@@ -32,6 +32,17 @@ CONTACT_FRICTION = (0.3, 0.005, 0.0001)
 # collider of the round pins (``build_model(native_ccd=...)``); folders from before it was recorded used native CCD
 SIMULATOR = {"pin_collider": "libccd"}
 LEGACY_SIMULATOR = {"pin_collider": "native_ccd"}
+
+
+def simulator_for(task: TaskSpec | str, simulator: dict = SIMULATOR) -> dict:
+    """The part of ``simulator`` that ``task``'s physics depends on: the pin collider only where the plug has
+    round pins (cylinders, collided through the CCD path); a plug of boxes meets the socket's boxes through
+    MuJoCo's dedicated box-box collider, which the CCD flag does not touch (tests/test_env.py checks usb is
+    bit-identical under both), so its stages run before the flag stay valid."""
+    from terdagger.sim.tasks import get_task
+
+    spec = get_task(task) if isinstance(task, str) else task
+    return dict(simulator) if any(h.shape == "round" for h in spec.holes) else {}
 SOCKET_COLLISION_GROUP = 5  # geom group of the socket's collision boxes: never drawn by terdagger.sim.render
 WALL_M = 0.003  # radial thickness of the hole walls beyond the chamfer
 HAND_MOUNT_Z_M = 0.0584  # where the fingers were mounted on the Franka hand, along the hand's z axis
