@@ -183,6 +183,7 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     assert ("failure_abs_offset_mm_median" in outcomes) == (outcomes["success"] == 0)
     report = (tmp_path / "res" / "cpu" / "report.md").read_text()
     assert "Table 1" in report and "How the evaluation rollouts ended" in report and (tmp_path / "res" / "cpu" / "table1.png").exists()
+    assert "TER-DAgger's rounds" in report and "(rounds.png)" in report and (tmp_path / "res" / "cpu" / "rounds.png").exists()
     videos = list((tmp_path / "res" / "cpu" / "videos").glob("usb_TER-DAgger_*.mp4"))
     assert videos and f"(videos/{videos[0].name})" in report
     # a rerun finds every stage done

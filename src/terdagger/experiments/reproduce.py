@@ -459,6 +459,7 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
                               for rows in summary[t].values() for v in rows.values())
     (res_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     plot_table1(summary, res_dir / "table1.png")
+    plot_rounds(summary, res_dir / "rounds.png")
     (res_dir / "report.md").write_text(report_markdown(summary, res_dir))
     console.print(f"report: {res_dir / 'report.md'}" + ("" if summary["complete"] else " (partial: rerun to continue)"))
     return summary
@@ -583,6 +584,42 @@ def plot_table1(summary: dict, path: Path) -> Path:
     return path
 
 
+def plot_rounds(summary: dict, path: Path) -> Path | None:
+    """TER-DAgger's success by DAgger round per task (95 % intervals), beside Base, the paper's one-round
+    residual and the paper's number; None when no task has rounds yet."""
+    rounds = {t: r for t, r in summary.get("ter_rounds", {}).items() if r}
+    if not rounds:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(rounds), figsize=(4.2 * len(rounds), 3.2), squeeze=False, sharey=True)
+    for ax, (t, rs) in zip(axes[0], rounds.items()):
+        x = np.array([r["round"] for r in rs])
+        y = np.array([100 * r["rate"] for r in rs])
+        ci = np.array([[100 * c for c in r["ci95"]] for r in rs])
+        ax.errorbar(x, y, yerr=[y - ci[:, 0], ci[:, 1] - y], marker="o", capsize=3, label="TER-DAgger (recipe)")
+        for name, style in (("Base", ":"), (TER_PAPER_RECIPE, "-.")):
+            rate = summary["table4"].get(t, {}).get(name) if name == "Base" else summary.get("supplementary", {}).get(t, {}).get(name)
+            if rate is not None:
+                ax.axhline(100 * rate, ls=style, color="gray", lw=1, label=f"{name}: {100 * rate:.0f} %")
+        paper = summary["paper"]["table1"].get(t, {}).get("TER-DAgger")
+        if paper is not None:
+            ax.axhline(100 * paper, ls="--", color="k", lw=1, label=f"paper (one round): {100 * paper:.0f} %")
+        ax.set_xticks(x)
+        ax.set_xlabel("DAgger round")
+        ax.set_title(t, fontsize=9)
+        ax.set_ylim(0, 105)
+        ax.legend(fontsize=6, loc="lower right")
+    axes[0][0].set_ylabel("success [%]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def _pct(rate) -> str:
     return "–" if rate is None else f"{100 * rate:.0f} %"
 
@@ -647,6 +684,8 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
                 L.append(f"| {t} | {r['round']} | {100 * r['rate']:.0f} % [{100 * r['ci95'][0]:.0f}, "
                          f"{100 * r['ci95'][1]:.0f}] | {st['interventions']} | {st['oracle_false_alarms']} | "
                          f"{st['rollouts']} |")
+        if (res_dir / "rounds.png").exists():
+            L += ["", "![TER-DAgger by round](rounds.png)"]
     L += ["", "## Table 4", "", "| method | " + " | ".join(tasks) + " |",
           "|---|" + "---|" * len(tasks)]
     for m in ("ACT", "Base"):
