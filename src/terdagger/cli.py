@@ -102,10 +102,25 @@ def _cmd_dagger(args) -> int:
     return 0
 
 
-def _cmd_reproduce(args) -> int:
+def ter_recipe_from_args(args):
+    """``reproduce``'s TER-DAgger recipe: ``--ter-recipe`` (default: the profile's), with ``--ter-rounds``,
+    ``--ter-seeds`` and ``--ter-set`` (which replaces the recipe's overrides; ``--ter-set =`` clears them)."""
     from dataclasses import replace
 
-    from terdagger.experiments.reproduce import TER_RECIPES, ReproduceConfig, reproduce
+    from terdagger.experiments.reproduce import TER_RECIPES
+
+    recipe = TER_RECIPES[args.ter_recipe or args.profile]
+    if args.ter_rounds is not None:
+        recipe = replace(recipe, rounds=args.ter_rounds)
+    if args.ter_seeds is not None:
+        recipe = replace(recipe, residual_seeds=args.ter_seeds)
+    if args.ter_set is not None:
+        recipe = replace(recipe, overrides=tuple((k, v) for k, v in args.ter_set if k))
+    return recipe
+
+
+def _cmd_reproduce(args) -> int:
+    from terdagger.experiments.reproduce import ReproduceConfig, reproduce
 
     _task_list(list(args.tasks) + list(args.ablation_tasks))
     epochs = {k: int(v) for k, v in (args.epochs or [])}
@@ -115,19 +130,13 @@ def _cmd_reproduce(args) -> int:
         if not field:
             raise ValueError(f"--set needs TYPE.KEY=VALUE (TYPE in act, filic, base, residual), got {key!r}")
         overrides.setdefault(kind, {})[field] = value
-    recipe = TER_RECIPES[args.ter_recipe or args.profile]
-    if args.ter_rounds is not None:
-        recipe = replace(recipe, rounds=args.ter_rounds)
-    if args.ter_seeds is not None:
-        recipe = replace(recipe, residual_seeds=args.ter_seeds)
-    if args.ter_set is not None:
-        recipe = replace(recipe, overrides=tuple((k, v) for k, v in args.ter_set if k))  # --ter-set '=' clears
     reproduce(ReproduceConfig(tuple(args.tasks), args.profile, str(args.work), str(args.results), args.demos,
                               args.corrections, args.trials, args.detect_episodes, tuple(args.ablation_tasks),
                               workers=args.workers, backend=args.backend, image_hw=args.image_size, epochs=epochs,
                               overrides=overrides, max_steps=args.max_steps, videos=not args.no_videos,
                               report_only=args.report_only, part=args.part,
-                              methods=tuple(args.methods) if args.methods else None, ter_recipe=recipe))
+                              methods=tuple(args.methods) if args.methods else None,
+                              ter_recipe=ter_recipe_from_args(args)))
     return 0
 
 
