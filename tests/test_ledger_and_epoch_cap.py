@@ -176,7 +176,7 @@ def test_the_ter_recipe_by_profile_and_from_the_command_line():
     assert (cpu.rounds, cpu.residual_seeds, cpu.overrides) == (3, 2, BLENDED_RESIDUAL) and not cpu.is_paper
     assert cpu.tag() == ("r3-s2-aux_offset_anchor=current-aux_offset_weight=1.0-gated_offset=true-"
                          "gated_offset_mode=replace")
-    assert "3 DAgger round(s) of 20 corrections" in cpu.describe(20)
+    assert "3 DAgger rounds of 20 corrections" in cpu.describe(20)
     assert ReproduceConfig(ter_recipe=TerRecipe()).recipe.is_paper
     with pytest.raises(ValueError, match="rounds >= 1"):
         TerRecipe(rounds=0)

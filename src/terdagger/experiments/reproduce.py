@@ -85,9 +85,11 @@ class TerRecipe:
         if self.is_paper:
             return f"the paper's: one DAgger round of {corrections} corrections, one residual"
         sets = ", ".join(f"{k}={v}" for k, v in sorted(self.overrides)) or "the paper's residual head"
-        return (f"{self.rounds} DAgger round(s) of {corrections} corrections each (round 1: the base policy's "
-                f"corrections, shared with every method), per round the mean of {self.residual_seeds} residual(s) "
-                f"trained with seeds 0..{self.residual_seeds - 1}; residual config: {sets}")
+        rounds = f"{self.rounds} DAgger round{'s' * (self.rounds > 1)}"
+        seeds = ("one residual" if self.residual_seeds == 1 else
+                 f"the mean of {self.residual_seeds} residuals trained with seeds 0..{self.residual_seeds - 1}")
+        return (f"{rounds} of {corrections} corrections each (round 1: the base policy's corrections, shared with "
+                f"every method), per round {seeds}; residual config: {sets}")
 
 
 # the blended gated-offset residual (results/cpu/rerun/README.md, sessions 13-15): a gate blends the absolute
@@ -374,8 +376,9 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
 
         recipe = cfg.recipe
         if not recipe.is_paper:  # Table 1's TER-DAgger: the profile's recipe, DAgger rounds from these corrections
+            recipe_dir = T / "ter" / f"recipe_{recipe.tag()}"
             ter = stage(f"{task}/ter/recipe/{recipe.tag()}", lambda: _ter_rounds(
-                cfg, recipe, task, ckpt["base"], corr, threshold, T / "ter" / f"recipe_{recipe.tag()}", console),
+                cfg, recipe, task, ckpt["base"], corr, threshold, recipe_dir, console),
                 elsewhere=not wanted("TER-DAgger"))
             runs["TER-DAgger"], evals["TER-DAgger"] = (ckpt["base"], ter and ter["residual"]), ter
         full = residual(FULL, 20, elsewhere=not wanted("TER-DAgger"))
@@ -442,10 +445,10 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
                                        for n in cfg.n_points}
         summary["interventions"][task] = {m: rollout_stats(c) for m, c in (("TER-DAgger", corr), ("HG-DAgger", hg_corr))
                                           if c is not None}
-        if not recipe.is_paper:
-            ter = evals.get("TER-DAgger")
-            summary.setdefault("ter_rounds", {})[task] = None if ter is None else ter["rounds"]
-            for rnd in (ter or {}).get("rounds", [])[1:]:  # round 1's corrections are the row above
+        if not recipe.is_paper:  # (while the recipe runs: the rounds finished so far)
+            ter = evals.get("TER-DAgger") or {"rounds": _rounds_so_far(recipe_dir, recipe)}
+            summary.setdefault("ter_rounds", {})[task] = ter["rounds"] or None
+            for rnd in ter["rounds"][1:]:  # round 1's corrections are the row above
                 summary["interventions"][task][f"TER-DAgger round {rnd['round']}"] = rnd["interventions"]
         summary.setdefault("outcomes", {})[task] = {m: _outcomes(e) for m, e in evals.items() if e is not None}
         summary.setdefault("ci95", {})[task] = {m: e["ci95"] for m, e in evals.items() if e is not None}
@@ -470,7 +473,7 @@ def _ter_rounds(cfg: ReproduceConfig, recipe: TerRecipe, task: str, base: str, c
     """Table 1's TER-DAgger under ``recipe``: its DAgger rounds (``terdagger.experiments.dagger``, resumable
     round by round) from the reproduction's base policy and first corrections. Returns the last round's
     evaluation, its residual checkpoint(s) and every round's rate, interventions and stage times."""
-    from terdagger.experiments.dagger import RoundConfig, round_dir, run_round, summary_name
+    from terdagger.experiments.dagger import RoundConfig, run_round
 
     overrides = {**cfg.overrides.get("residual", {}), **dict(recipe.overrides)} or None
     rc = RoundConfig(task, base, str(out), corrections=cfg.corrections, profile=cfg.profile, threshold=threshold,
@@ -479,13 +482,23 @@ def _ter_rounds(cfg: ReproduceConfig, recipe: TerRecipe, task: str, base: str, c
                      rounds=recipe.rounds, residual_seeds=recipe.residual_seeds, round1_corrections=corrections,
                      backend=cfg.backend, threads=cfg.threads, train_progress=False)
     last = run_round(rc, console)
+    return last["eval"] | {"recipe": recipe.tag(), "residual": last["residual"], "rounds": _rounds_so_far(out, recipe)}
+
+
+def _rounds_so_far(out: Path, recipe: TerRecipe) -> list[dict]:
+    """The recipe's rounds evaluated so far in ``out`` (each round's summary): its rate, interventions, times."""
+    from terdagger.experiments.dagger import round_dir, summary_name
+
     rounds = []
     for r in range(1, recipe.rounds + 1):
-        s = json.loads((round_dir(out, r) / summary_name()).read_text())
+        path = round_dir(out, r) / summary_name()
+        if not path.exists():
+            break
+        s = json.loads(path.read_text())
         rounds.append({"round": r, "rate": s["success_rate"], "ci95": s["ci95"], "rollout_residual": s["rollout_residual"],
                        "residual": s["residual"], "interventions": s["interventions"],
                        "stage_seconds": s["stage_seconds"]})
-    return last["eval"] | {"recipe": recipe.tag(), "residual": last["residual"], "rounds": rounds}
+    return rounds
 
 
 def _training_seconds(stages: dict) -> dict[str, float]:
@@ -676,7 +689,8 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
     rounds = {t: r for t, r in summary.get("ter_rounds", {}).items() if r}
     if rounds:
         L += ["", "## TER-DAgger's rounds", "", "Success of base + that round's residual(s) over the evaluation "
-              "trials; round r >= 2 was collected by rolling out round r-1's.", "",
+              "trials; round r >= 2 was collected by rolling out round r-1's (in a partial report: the rounds "
+              "finished so far; Table 1 takes the last).", "",
               "| task | round | success | interventions | false alarms | rollouts |", "|---|---|---|---|---|---|"]
         for t, rs in rounds.items():
             for r in rs:
