@@ -193,7 +193,7 @@ def collect_corrections(cfg: CollectConfig, progress=None, runner=None, env=None
         _log_line(log_path, rec)
         seed += 1
     store.close()  # give up the writer's lock: the next round (or stage) in this process may append to it
-    return EpisodeStore.open(cfg.out)
+    return EpisodeStore.open(cfg.out, verify=False)  # every episode was validated by add_episode above
 
 
 def rollout_stats(corrections_path: str | Path) -> dict:

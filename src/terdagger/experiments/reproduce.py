@@ -614,8 +614,9 @@ def plot_rounds(summary: dict, path: Path) -> Path | None:
         y = np.array([100 * r["rate"] for r in rs])
         ci = np.array([[100 * c for c in r["ci95"]] for r in rs])
         ax.errorbar(x, y, yerr=[y - ci[:, 0], ci[:, 1] - y], marker="o", capsize=3, label="TER-DAgger (recipe)")
-        for name, style in (("Base", ":"), (TER_PAPER_RECIPE, "-.")):
-            rate = summary["table4"].get(t, {}).get(name) if name == "Base" else summary.get("supplementary", {}).get(t, {}).get(name)
+        beside = {"Base": summary["table4"].get(t, {}).get("Base"),
+                  TER_PAPER_RECIPE: summary.get("supplementary", {}).get(t, {}).get(TER_PAPER_RECIPE)}
+        for (name, rate), style in zip(beside.items(), (":", "-.")):
             if rate is not None:
                 ax.axhline(100 * rate, ls=style, color="gray", lw=1, label=f"{name}: {100 * rate:.0f} %")
         paper = summary["paper"]["table1"].get(t, {}).get("TER-DAgger")

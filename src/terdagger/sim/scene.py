@@ -24,7 +24,7 @@ import mujoco
 import numpy as np
 
 from terdagger.geometry import mat_to_quat, quat_to_mat
-from terdagger.sim.tasks import Hole, TaskSpec
+from terdagger.sim.tasks import Hole, TaskSpec, get_task
 
 CONTACT_SOLREF = (0.004, 1.0)
 CONTACT_FRICTION = (0.3, 0.005, 0.0001)
@@ -39,8 +39,6 @@ def simulator_for(task: TaskSpec | str, simulator: dict = SIMULATOR) -> dict:
     round pins (cylinders, collided through the CCD path); a plug of boxes meets the socket's boxes through
     MuJoCo's dedicated box-box collider, which the CCD flag does not touch (tests/test_env.py checks usb is
     bit-identical under both), so its stages run before the flag stay valid."""
-    from terdagger.sim.tasks import get_task
-
     spec = get_task(task) if isinstance(task, str) else task
     return dict(simulator) if any(h.shape == "round" for h in spec.holes) else {}
 SOCKET_COLLISION_GROUP = 5  # geom group of the socket's collision boxes: never drawn by terdagger.sim.render
