@@ -4,15 +4,17 @@ Per task: demonstrations -> ACT / FILIC / base policies -> detector evaluation (
 corrections -> residual policies (Table 1; Tables 5 and 6 on the ablation tasks) -> HG-DAgger (oracle takeovers,
 fine-tuned base) -> Retrain / Finetune (on X_correct) -> evaluation of every method -> videos -> report.
 
-Every stage is recorded in ``<work>/stages.json`` when it finishes (with its wall time); a rerun skips
-finished stages, and training / collection stages resume from their own checkpoints and stores.
+Every stage is recorded in ``<work>/stages.json`` when it finishes (with its wall time and the fingerprints of
+the files it made: ``terdagger.experiments.ledger``); a rerun skips finished stages, and training / collection
+stages resume from their own checkpoints and stores. A copy of the ledger goes beside the report
+(``<results>/<profile>/ledger``): on a new machine ``scripts/import_stages.py`` brings it into a fresh work
+folder, and the run goes on, making again (and checking against their fingerprints) only the files that the
+stages still to run need.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,6 +32,17 @@ from terdagger.experiments.dagger import (
     residual_tag,
     rollout_stats,
     train_or_resume,
+)
+from terdagger.experiments.ledger import (  # noqa: F401  (Ledger & co. are part of this module's interface)
+    Claim,
+    Ledger,
+    Redo,
+    check_simulator,
+    import_stages,
+    made_paths,
+    need,
+    recorded,
+    recorded_simulator,
 )
 from terdagger.runtime import TERMINATIONS
 
@@ -153,136 +166,6 @@ def _is_ablation_stage(name: str) -> bool:
     return "/eval/TER[" in name
 
 
-class Ledger:
-    """``stages.json``: finished stages, their outputs and wall times.
-
-    Several ``reproduce`` processes may share one ledger (e.g. one per task, to use both cores while each
-    trains on one): a finished stage is merged into the file as it is on disk, under an exclusive lock, and
-    written atomically, so no process drops another's stages.
-    """
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.data = self._read()
-
-    def _read(self) -> dict:
-        return json.loads(self.path.read_text()) if self.path.exists() else {}
-
-    def run(self, name: str, fn):
-        self.data = self._read()  # another process may have finished it meanwhile
-        if name in self.data:
-            return self.data[name]["output"]
-        t0 = time.perf_counter()
-        out = fn()
-        self.record(name, out, time.perf_counter() - t0)
-        return out
-
-    def record(self, name: str, output, seconds: float) -> None:
-        import fcntl
-
-        with open(self.path.with_suffix(".lock"), "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            self.data = self._read()
-            self.data[name] = {"output": output, "seconds": seconds}
-            tmp = self.path.with_suffix(f".{os.getpid()}.tmp")
-            tmp.write_text(json.dumps(self.data, indent=1, default=str))
-            os.replace(tmp, self.path)
-
-    def seconds(self) -> dict[str, float]:
-        self.data = self._read()
-        return {k: v["seconds"] for k, v in self.data.items()}
-
-
-def recorded_simulator(work: Path) -> dict | None:
-    """The simulator a work folder's stages ran on: ``simulator.json`` beside ``stages.json``; a ledger without
-    it is from before it was recorded (``LEGACY_SIMULATOR``); None for a folder with no stage yet."""
-    from terdagger.sim.scene import LEGACY_SIMULATOR
-
-    path = work / "simulator.json"
-    if path.exists():
-        return json.loads(path.read_text())
-    return LEGACY_SIMULATOR if Ledger(work / "stages.json").data else None
-
-
-def check_simulator(work: Path, tasks=()) -> None:
-    """Refuse a work folder whose finished stages of ``tasks`` ran on another simulator than this code's
-    (``terdagger.sim.scene.SIMULATOR``, as far as each task depends on it: ``simulator_for``): its cells would
-    be read back beside new ones. A fresh folder records the current one."""
-    from terdagger.sim.scene import SIMULATOR, simulator_for
-
-    recorded = recorded_simulator(work)
-    if recorded is None:
-        (work / "simulator.json").write_text(json.dumps(SIMULATOR, indent=1))
-        return
-    for task in tasks:
-        if simulator_for(task, recorded) != simulator_for(task, SIMULATOR):
-            raise SystemExit(f"{work} holds {task} stages run on simulator {recorded}, this code simulates "
-                             f"{SIMULATOR}: use a new --work (or --report-only to write the old folder's report)")
-
-
-def import_stages(src: Path, dst: Path, task: str) -> list[str]:
-    """Copy ``task``'s finished stages from the work folder ``src`` into ``dst``'s ledger (those ``dst`` lacks),
-    so a reproduction in ``dst`` goes on from them instead of running them again. Refused unless both folders'
-    simulators agree as far as ``task`` depends on them (``simulator_for``: e.g. usb's stages from a native-CCD
-    folder in a libccd one). The outputs keep pointing into ``src``: keep it. Returns the imported names."""
-    from terdagger.sim.scene import SIMULATOR, simulator_for
-
-    src_sim, dst_sim = recorded_simulator(src), recorded_simulator(dst) or SIMULATOR
-    if src_sim is None:
-        raise ValueError(f"{src} has no finished stage")
-    if simulator_for(task, src_sim) != simulator_for(task, dst_sim):
-        raise ValueError(f"{task}'s stages in {src} ran on simulator {src_sim}, {dst} is {dst_sim}: "
-                         f"{task} depends on the difference, its stages must run again")
-    check_simulator(dst, [task])  # records dst's simulator when it is fresh
-    source, target = Ledger(src / "stages.json"), Ledger(dst / "stages.json")
-    names = [k for k in source.data if k.startswith(f"{task}/") and k not in target.data]
-    for name in names:
-        target.record(name, source.data[name]["output"], source.data[name]["seconds"])
-    return names
-
-
-class Claim:
-    """A stage chain that one process works on: an exclusive, non-blocking ``flock`` on ``<dir>/<name>.lock``.
-
-    Two ``--part ablations`` processes thus split the Table 5 / 6 residuals between them: each skips a variant
-    the other holds. The kernel drops the lock when its process dies, so a killed run leaves nothing stale.
-    ``held`` is False when another process holds it. ``enabled=False`` takes no lock and counts as held (a
-    report-only run, which only reads the ledger).
-    """
-
-    def __init__(self, directory: Path, name: str, enabled: bool = True) -> None:
-        self.path = directory / f"{name.replace('/', '_')}.lock"
-        self.enabled = enabled
-        self.held = False
-        self._file = None
-
-    def __enter__(self) -> "Claim":
-        import fcntl
-
-        if not self.enabled:
-            self.held = True
-            return self
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "a+")
-        try:
-            fcntl.flock(self._file, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            self._file.close()
-            self._file = None
-            return self
-        self.held = True
-        self._file.truncate(0)
-        self._file.write(f"{os.getpid()}\n")
-        self._file.flush()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._file is not None:
-            self._file.close()  # closing the descriptor releases the lock
-            self._file = None
-        self.held = False
-
-
 def _subset_tag(regions) -> str:
     return "-".join(r for r in regions)
 
@@ -321,21 +204,22 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
     def wanted(*methods) -> bool:
         return cfg.methods is None or any(m in cfg.methods for m in methods)
 
-    def stage(name, fn, elsewhere=False):
+    def stage(name, fn, elsewhere=False, products=made_paths):
+        """``name``'s output: run now, recorded, or a ``Redo`` (recorded, files gone: ``need`` makes it again)."""
         mine = {"all": True, "main": not _is_ablation_stage(name), "ablations": _is_ablation_stage(name)}[cfg.part]
         if cfg.report_only or not mine or elsewhere:  # another process's stage: what the ledger on disk says (None if not done)
             ledger.data = ledger._read()
             return ledger.data.get(name, {}).get("output")
         console.log(f"stage {name}", markup=False)  # names hold [...]: no rich markup
-        return ledger.run(name, fn)
+        return ledger.run(name, fn, products)
 
     def train(kind, data, out, init=None, finetune=False):
         epochs = ep.get("finetune" if finetune else kind)
-        return str(train_or_resume(cfg.profile, kind, [str(d) for d in data], out, init=init, epochs=epochs,
+        return str(train_or_resume(cfg.profile, kind, [str(need(d)) for d in data], out, init=need(init), epochs=epochs,
                                    overrides=ov.get(kind), progress=False, threads=cfg.threads))
 
     def evaluate(task, policy, residual=None):
-        r = evaluate_policy(task, policy, residual, cfg.trials, workers=cfg.workers, backend=cfg.backend,
+        r = evaluate_policy(task, need(policy), need(residual), cfg.trials, workers=cfg.workers, backend=cfg.backend,
                             max_steps=cfg.max_steps)
         return r.to_json()
 
@@ -345,18 +229,34 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
     for task in cfg.tasks:
         T = work / task
         console.rule(f"{task}")
-        runs: dict[str, tuple] = {}
         evals: dict[str, dict | None] = {}
 
         def evaluated(method, policy, residual=None, name=None, want=None):
-            runs[method] = (policy, residual)
             evals[method] = stage(name or f"{task}/eval/{method}", lambda: evaluate(task, policy, residual),
                                   elsewhere=not wanted(want or method))
+            video(method, lambda: (need(policy), need(residual)))
+
+        def interventions(kind, corrections):
+            """How collecting ``corrections`` went (rollouts, alarms, false alarms): a stage of its own, so a
+            report needs no store once it is recorded."""
+            if corrections is None:
+                return None
+            stats = stage(f"{task}/{kind}/interventions", lambda: rollout_stats(need(corrections)))
+            if stats is None and isinstance(corrections, str) and Path(corrections).exists():
+                stats = rollout_stats(corrections)  # report-only, before the stage ran
+            return stats
+
+        def video(method, policies):
+            """One success and one failure of ``method``, right after its evaluation (while its files are here)."""
+            if (cfg.videos and method in METHODS and evals.get(method) is not None and wanted(method)
+                    and f"{task}/videos" not in ledger.data):  # (a ledger from before: one stage for all)
+                stage(f"{task}/videos/{method}", lambda: _videos(task, method, *policies(), evals[method],
+                                                                 res_dir / "videos", cfg.max_steps))
 
         # the base policy, the detector and TER-DAgger: the paper's headline first
         demos = stage(f"{task}/demos", lambda: str(collect(task, cfg.demos, T / "demos.zarr", "base", hw).path))
         ckpt = {"base": stage(f"{task}/train/base", lambda: train("base", [demos], T / "base"))}
-        det = stage(f"{task}/detect", lambda: detect_eval(task, ckpt["base"], cfg.detect_episodes, res_dir / "detection",
+        det = stage(f"{task}/detect", lambda: detect_eval(task, need(ckpt["base"]), cfg.detect_episodes, res_dir / "detection",
                                                           workers=cfg.workers, console=console,
                                                           max_steps=cfg.max_steps, backend=cfg.backend)) or {}
         summary["detection"][task] = {d: {"precision": v["precision"], "recall": v["recall"], "threshold": v["threshold"]}
@@ -366,21 +266,22 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
             threshold = _fallback_threshold(res_dir / "detection" / f"detection_{task}.json")
             summary["detection"][task]["note"] = f"{det.get('note')}; DAgger threshold fell back to {threshold:.3g}"
         corr = stage(f"{task}/ter/corrections", lambda: str(collect_corrections(CollectConfig(
-            task, ckpt["base"], str(T / "ter" / "corrections.zarr"), cfg.corrections, "force", threshold)).path))
+            task, need(ckpt["base"]), str(T / "ter" / "corrections.zarr"), cfg.corrections, "force", threshold)).path))
 
         def residual(regions, n, elsewhere=False):
             tag = residual_tag(regions, n)
             store = stage(f"{task}/ter/data/{tag}", lambda: str(
-                build_residual_store(corr, T / "ter" / f"residual_{tag}.zarr", n, regions).path), elsewhere)
+                build_residual_store(need(corr), T / "ter" / f"residual_{tag}.zarr", n, regions).path), elsewhere)
             return stage(f"{task}/ter/train/{tag}", lambda: train("residual", [store], T / "ter" / tag), elsewhere)
 
         recipe = cfg.recipe
         if not recipe.is_paper:  # Table 1's TER-DAgger: the profile's recipe, DAgger rounds from these corrections
             recipe_dir = T / "ter" / f"recipe_{recipe.tag()}"
             ter = stage(f"{task}/ter/recipe/{recipe.tag()}", lambda: _ter_rounds(
-                cfg, recipe, task, ckpt["base"], corr, threshold, recipe_dir, console),
-                elsewhere=not wanted("TER-DAgger"))
-            runs["TER-DAgger"], evals["TER-DAgger"] = (ckpt["base"], ter and ter["residual"]), ter
+                cfg, recipe, task, need(ckpt["base"]), need(corr), threshold, recipe_dir, console),
+                elsewhere=not wanted("TER-DAgger"), products=lambda out: list(out["residual"]))
+            evals["TER-DAgger"] = recorded(ter)
+            video("TER-DAgger", lambda: (need(ckpt["base"]), need(ter)["residual"]))
         full = residual(FULL, 20, elsewhere=not wanted("TER-DAgger"))
         evaluated("Base", ckpt["base"])
         # the paper's recipe (one round, one residual): Table 1's row under it, else a supplementary row; and
@@ -392,15 +293,15 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
             ckpt[kind] = stage(f"{task}/train/{kind}", lambda k=kind: train(k, [demos], T / k), not wanted(method))
             evaluated(method, ckpt[kind])
         # the baselines that use the 50 corrections: X_correct (Finetune, Retrain) and oracle takeovers (HG-DAgger)
-        corrected = stage(f"{task}/xcorrect/data", lambda: str(build_corrected_store(corr, T / "xcorrect.zarr", 20).path),
+        corrected = stage(f"{task}/xcorrect/data", lambda: str(build_corrected_store(need(corr), T / "xcorrect.zarr", 20).path),
                           not wanted("Finetune", "Retrain"))
         evaluated("Finetune", stage(f"{task}/finetune/train", lambda: train("base", [corrected], T / "finetune",
                                                                           init=ckpt["base"], finetune=True),
                                     not wanted("Finetune")))
         hg_corr = stage(f"{task}/hg/corrections", lambda: str(collect_corrections(CollectConfig(
-            task, ckpt["base"], str(T / "hg" / "corrections.zarr"), cfg.corrections, "oracle")).path),
+            task, need(ckpt["base"]), str(T / "hg" / "corrections.zarr"), cfg.corrections, "oracle")).path),
                         not wanted("HG-DAgger", HG_AGGREGATED))
-        takeover = stage(f"{task}/hg/data", lambda: str(build_takeover_store(hg_corr, T / "hg" / "takeover.zarr").path),
+        takeover = stage(f"{task}/hg/data", lambda: str(build_takeover_store(need(hg_corr), T / "hg" / "takeover.zarr").path),
                          not wanted("HG-DAgger", HG_AGGREGATED))
         evaluated("HG-DAgger", stage(f"{task}/hg/train", lambda: train("base", [takeover], T / "hg" / "base",
                                                                      init=ckpt["base"], finetune=True),
@@ -443,8 +344,9 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
             summary["table5"][task] = t5
             summary["table6"][task] = {n: rate(paper_row if n == 20 else f"TER[{_subset_tag(FULL)},N={n}]")
                                        for n in cfg.n_points}
-        summary["interventions"][task] = {m: rollout_stats(c) for m, c in (("TER-DAgger", corr), ("HG-DAgger", hg_corr))
-                                          if c is not None}
+        summary["interventions"][task] = {m: stats for m, stats in (("TER-DAgger", interventions("ter", corr)),
+                                                                     ("HG-DAgger", interventions("hg", hg_corr)))
+                                          if stats is not None}
         if not recipe.is_paper:  # (while the recipe runs: the rounds finished so far)
             ter = evals.get("TER-DAgger") or {"rounds": _rounds_so_far(recipe_dir, recipe)}
             summary.setdefault("ter_rounds", {})[task] = ter["rounds"] or None
@@ -454,8 +356,8 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
         summary.setdefault("ci95", {})[task] = {m: e["ci95"] for m, e in evals.items() if e is not None}
         summary.setdefault("seeds", {})[task] = {m: [e["seeds"][0], e["seeds"][-1]] for m, e in evals.items()
                                                  if e is not None}
-        if cfg.videos and all(evals.get(m) is not None for m in METHODS) and cfg.methods is None:
-            stage(f"{task}/videos", lambda: _videos(task, runs, evals, res_dir / "videos", cfg.max_steps))
+    if not cfg.report_only:  # what a fresh machine needs to go on (import_stages): beside the report
+        ledger.save_copy(res_dir / "ledger", cfg.tasks)
     summary["stage_seconds"] = ledger.seconds()
     summary["training_seconds"] = _training_seconds(ledger.data)
     summary["complete"] = all(v is not None for t in ("table1", "table4", "table5", "table6", "supplementary")
@@ -539,25 +441,22 @@ def _fallback_threshold(detection_json: Path) -> float:
     return float(max(max(e["traces"]["force"]) for e in data["episodes"]))
 
 
-def _videos(task, runs, evals, out: Path, max_steps) -> dict:
-    """One success and one failure per method, re-run from their evaluation seeds with images."""
+def _videos(task, method, policy, residual, e: dict, out: Path, max_steps) -> dict:
+    """One success and one failure of ``method``, re-run from its evaluation's seeds with images."""
     from terdagger.experiments.evaluate import make_env_for, make_runner
     from terdagger.runtime import run_policy
     from terdagger.video import write_video
 
     written = {}
-    for m in METHODS:
-        pol, res = runs[m]
-        e = evals[m]
-        runner = make_runner(pol, res)
-        env = make_env_for(task, runner)
-        for label, want in (("success", True), ("failure", False)):
-            seeds = [s for s, ok in zip(e["seeds"], e["success"]) if ok == want]
-            if not seeds:
-                continue
-            r = run_policy(env, runner, seeds[0], record_images=True, max_steps=max_steps)
-            frames = list(np.concatenate([r.arrays["front"], r.arrays["wrist"]], axis=2))
-            written[f"{m}/{label}"] = str(write_video(out / f"{task}_{m}_{label}.mp4", frames))
+    runner = make_runner(policy, residual)
+    env = make_env_for(task, runner)
+    for label, want in (("success", True), ("failure", False)):
+        seeds = [s for s, ok in zip(e["seeds"], e["success"]) if ok == want]
+        if not seeds:
+            continue
+        r = run_policy(env, runner, seeds[0], record_images=True, max_steps=max_steps)
+        frames = list(np.concatenate([r.arrays["front"], r.arrays["wrist"]], axis=2))
+        written[label] = str(write_video(out / f"{task}_{method}_{label}.mp4", frames))
     return written
 
 

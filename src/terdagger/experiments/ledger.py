@@ -1,0 +1,273 @@
+"""The reproduction's stage ledger: ``<work>/stages.json``, what each finished stage returned, how long it
+took, and a fingerprint of every file it made.
+
+Several ``reproduce`` processes may share one ledger. A finished stage whose files are gone (a new machine, a
+cleaned work folder: only the ledger was kept) is not run again unless a stage that needs its files runs:
+``Ledger.run`` then returns a :class:`Redo`, and :func:`need` makes it again and checks that what it made has
+the fingerprint the ledger recorded (the cells computed from the first one stay valid only then). So a ledger
+copied into the results folder (:meth:`Ledger.save_copy`) is enough to go on with a reproduction elsewhere.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+
+class StageMismatch(RuntimeError):
+    """A stage made again came out different from the one the ledger's later cells were computed from."""
+
+
+def fingerprint(path: str | os.PathLike) -> str:
+    """sha256 of what a stage made, not of when: an episode store's episode ends, metas and every array; a
+    policy checkpoint's weights and normalisation statistics (its meta holds wall times); any other file's
+    bytes."""
+    p = Path(path)
+    h = hashlib.sha256()
+    if p.is_dir():
+        from terdagger.data import EpisodeStore
+
+        with EpisodeStore.open(p, verify=False) as store:
+            h.update(np.asarray(store.episode_ends(), dtype=np.int64).tobytes())
+            for i in range(len(store)):
+                h.update(json.dumps(store.episode_meta(i), sort_keys=True).encode())
+            for key in sorted(store.keys):
+                arr, block = store.array(key), 4096
+                h.update(f"{key}{arr.dtype}{arr.shape}".encode())
+                for start in range(0, len(arr), block):
+                    h.update(np.ascontiguousarray(arr[start:start + block]).tobytes())
+    elif p.suffix == ".pt":
+        import torch
+
+        ckpt = torch.load(p, map_location="cpu", weights_only=True)
+        for group in ("model", "normalizer"):
+            for key, value in sorted((ckpt.get(group) or {}).items()):
+                value = value.numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
+                h.update(f"{group}/{key}{value.dtype}{value.shape}".encode())
+                h.update(np.ascontiguousarray(value).tobytes())
+    else:
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def made_paths(output) -> list[str]:
+    """The files a stage made, by default: its output when that is a path (a store, a checkpoint)."""
+    return [output] if isinstance(output, str) and Path(output).exists() else []
+
+
+@dataclass
+class Redo:
+    """A finished stage whose files are gone: :func:`need` makes it again (once), :func:`recorded` is what it
+    returned the first time (enough for a report)."""
+
+    ledger: "Ledger"
+    name: str
+    fn: Callable[[], Any]
+    products: Callable[[Any], list[str]]
+    gone: list[str]
+    _made: list = field(default_factory=list)
+
+    @property
+    def recorded(self):
+        return self.ledger.data[self.name]["output"]
+
+    def make(self):
+        if not self._made:
+            self._made.append(self.ledger.redo(self))
+        return self._made[0]
+
+
+def need(x):
+    """A stage's output for a stage that uses its files: a :class:`Redo` is made again first."""
+    return x.make() if isinstance(x, Redo) else x
+
+
+def recorded(x):
+    """A stage's output as the ledger holds it (its files may be gone)."""
+    return x.recorded if isinstance(x, Redo) else x
+
+
+class Ledger:
+    """``stages.json``: finished stages, their outputs, wall times and the fingerprints of the files they made.
+
+    Several ``reproduce`` processes may share one ledger (e.g. one per task, to use both cores while each
+    trains on one): a finished stage is merged into the file as it is on disk, under an exclusive lock, and
+    written atomically, so no process drops another's stages.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.data = self._read()
+
+    def _read(self) -> dict:
+        return json.loads(self.path.read_text()) if self.path.exists() else {}
+
+    def run(self, name: str, fn, products: Callable[[Any], list[str]] = made_paths):
+        """``name``'s output: recorded, or made now by ``fn``; a :class:`Redo` when its files are gone."""
+        self.data = self._read()  # another process may have finished it meanwhile
+        if name in self.data:
+            entry = self.data[name]
+            if "files" not in entry:  # recorded before files were fingerprinted: while they are here
+                made = products(entry["output"])
+                if made:
+                    self.record(name, entry["output"], entry["seconds"], {f: fingerprint(f) for f in made},
+                                **{k: v for k, v in entry.items() if k not in ("output", "seconds")})
+            gone = [f for f in self.data[name].get("files", {}) if not Path(f).exists()]
+            return Redo(self, name, fn, products, gone) if gone else self.data[name]["output"]
+        t0 = time.perf_counter()
+        out = fn()
+        self.record(name, out, time.perf_counter() - t0, {f: fingerprint(f) for f in products(out)})
+        return out
+
+    def redo(self, r: Redo):
+        """Make ``r`` again; refuse (:class:`StageMismatch`) when a file comes out other than recorded."""
+        t0 = time.perf_counter()
+        out = r.fn()
+        entry = self.data[r.name]
+        made = [fingerprint(f) for f in r.products(out)]  # in order: the work folder may have moved
+        made += ["not made"] * (len(entry["files"]) - len(made))
+        differ = [f"{f} (recorded {fp[:12]}, now {now[:12]})"
+                  for (f, fp), now in zip(entry["files"].items(), made) if now != fp]
+        if differ:
+            raise StageMismatch(
+                f"{r.name} was made again (its files were gone) and differs from the one the ledger's later stages "
+                f"used: {'; '.join(differ)}. Those stages' cells would mix two different {r.name}s: start a new "
+                f"--work, or remove the stages that depend on it from {self.path}")
+        # a path output may have moved with the work folder; any other output (cells) stays as first recorded
+        self.record(r.name, out if isinstance(out, str) else entry["output"], entry["seconds"],
+                    dict(zip(r.products(out), made)),
+                    redone_seconds=[*entry.get("redone_seconds", []), time.perf_counter() - t0])
+        return out
+
+    def record(self, name: str, output, seconds: float, files: dict[str, str] | None = None, **extra) -> None:
+        import fcntl
+
+        with open(self.path.with_suffix(".lock"), "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            self.data = self._read()
+            self.data[name] = {"output": output, "seconds": seconds, **({"files": files} if files else {}), **extra}
+            tmp = self.path.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text(json.dumps(self.data, indent=1, default=str))
+            os.replace(tmp, self.path)
+
+    def seconds(self) -> dict[str, float]:
+        self.data = self._read()
+        return {k: v["seconds"] for k, v in self.data.items()}
+
+    def save_copy(self, folder: Path, tasks) -> Path:
+        """``tasks``' stages and the work folder's simulator into ``folder`` (e.g. beside a report): with
+        :func:`import_stages` a reproduction goes on from them on another machine, making again only the
+        files the stages it still has to run need."""
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        self.data = self._read()
+        mine = {k: v for k, v in self.data.items() if k.split("/", 1)[0] in set(tasks)}
+        sim = recorded_simulator(self.path.parent)
+        for name, text in (("stages.json", json.dumps(mine, indent=1, default=str)),
+                           ("simulator.json", json.dumps(sim, indent=1) if sim is not None else None)):
+            if text is not None:
+                tmp = folder / f".{name}.{os.getpid()}.tmp"
+                tmp.write_text(text)
+                os.replace(tmp, folder / name)
+        return folder / "stages.json"
+
+
+def recorded_simulator(work: Path) -> dict | None:
+    """The simulator a work folder's stages ran on: ``simulator.json`` beside ``stages.json``; a ledger without
+    it is from before it was recorded (``LEGACY_SIMULATOR``); None for a folder with no stage yet."""
+    from terdagger.sim.scene import LEGACY_SIMULATOR
+
+    path = work / "simulator.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    return LEGACY_SIMULATOR if Ledger(work / "stages.json").data else None
+
+
+def check_simulator(work: Path, tasks=()) -> None:
+    """Refuse a work folder whose finished stages of ``tasks`` ran on another simulator than this code's
+    (``terdagger.sim.scene.SIMULATOR``, as far as each task depends on it: ``simulator_for``): its cells would
+    be read back beside new ones. A fresh folder records the current one."""
+    from terdagger.sim.scene import SIMULATOR, simulator_for
+
+    recorded = recorded_simulator(work)
+    if recorded is None:
+        (work / "simulator.json").write_text(json.dumps(SIMULATOR, indent=1))
+        return
+    for task in tasks:
+        if simulator_for(task, recorded) != simulator_for(task, SIMULATOR):
+            raise SystemExit(f"{work} holds {task} stages run on simulator {recorded}, this code simulates "
+                             f"{SIMULATOR}: use a new --work (or --report-only to write the old folder's report)")
+
+
+def import_stages(src: Path, dst: Path, task: str) -> list[str]:
+    """Copy ``task``'s finished stages from the work folder ``src`` into ``dst``'s ledger (those ``dst`` lacks),
+    so a reproduction in ``dst`` goes on from them instead of running them again. Refused unless both folders'
+    simulators agree as far as ``task`` depends on them (``simulator_for``: e.g. usb's stages from a native-CCD
+    folder in a libccd one). The outputs keep pointing where they pointed; ``src`` may also be a ledger copy
+    (:meth:`Ledger.save_copy`) whose files are gone: they are made again when needed. Returns the imported
+    names."""
+    from terdagger.sim.scene import SIMULATOR, simulator_for
+
+    src_sim, dst_sim = recorded_simulator(src), recorded_simulator(dst) or SIMULATOR
+    if src_sim is None:
+        raise ValueError(f"{src} has no finished stage")
+    if simulator_for(task, src_sim) != simulator_for(task, dst_sim):
+        raise ValueError(f"{task}'s stages in {src} ran on simulator {src_sim}, {dst} is {dst_sim}: "
+                         f"{task} depends on the difference, its stages must run again")
+    Path(dst).mkdir(parents=True, exist_ok=True)
+    check_simulator(dst, [task])  # records dst's simulator when it is fresh
+    source, target = Ledger(src / "stages.json"), Ledger(dst / "stages.json")
+    names = [k for k in source.data if k.startswith(f"{task}/") and k not in target.data]
+    for name in names:
+        entry = dict(source.data[name])
+        target.record(name, entry.pop("output"), entry.pop("seconds"), entry.pop("files", None), **entry)
+    return names
+
+
+class Claim:
+    """A stage chain that one process works on: an exclusive, non-blocking ``flock`` on ``<dir>/<name>.lock``.
+
+    Two ``--part ablations`` processes thus split the Table 5 / 6 residuals between them: each skips a variant
+    the other holds. The kernel drops the lock when its process dies, so a killed run leaves nothing stale.
+    ``held`` is False when another process holds it. ``enabled=False`` takes no lock and counts as held (a
+    report-only run, which only reads the ledger).
+    """
+
+    def __init__(self, directory: Path, name: str, enabled: bool = True) -> None:
+        self.path = directory / f"{name.replace('/', '_')}.lock"
+        self.enabled = enabled
+        self.held = False
+        self._file = None
+
+    def __enter__(self) -> "Claim":
+        import fcntl
+
+        if not self.enabled:
+            self.held = True
+            return self
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "a+")
+        try:
+            fcntl.flock(self._file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._file.close()
+            self._file = None
+            return self
+        self.held = True
+        self._file.truncate(0)
+        self._file.write(f"{os.getpid()}\n")
+        self._file.flush()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._file is not None:
+            self._file.close()  # closing the descriptor releases the lock
+            self._file = None
+        self.held = False

@@ -1,0 +1,108 @@
+"""The ledger's file fingerprints and lazy remaking: a finished stage whose files are gone is made again only
+when a stage that needs them runs, and only if it comes out as recorded."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from terdagger.experiments.ledger import (
+    Ledger,
+    Redo,
+    StageMismatch,
+    check_simulator,
+    fingerprint,
+    import_stages,
+    need,
+    recorded,
+)
+from terdagger.training.synthetic import write_synthetic_store
+
+
+def test_a_store_fingerprint_is_its_content_not_its_files(tmp_path):
+    a = write_synthetic_store(tmp_path / "a.zarr", 2, 7, (8, 8), seed=3)
+    b = write_synthetic_store(tmp_path / "b.zarr", 2, 7, (8, 8), seed=3)  # the same episodes, written later
+    c = write_synthetic_store(tmp_path / "c.zarr", 2, 7, (8, 8), seed=4)
+    assert fingerprint(a) == fingerprint(b) != fingerprint(c)
+
+
+def test_a_checkpoint_fingerprint_is_its_weights_and_statistics_not_its_meta(tmp_path):
+    def save(name, w, meta):
+        torch.save({"model": {"w": w}, "normalizer": {"mean": torch.zeros(3)}, "meta": meta}, tmp_path / name)
+        return tmp_path / name
+
+    w = torch.arange(6.0).reshape(2, 3)
+    first, later = save("a.pt", w, {"seconds": 1.0}), save("b.pt", w.clone(), {"seconds": 9.0})
+    nudged = save("c.pt", w + torch.tensor(1e-6), {"seconds": 1.0})
+    assert fingerprint(first) == fingerprint(later) != fingerprint(nudged)
+
+
+def _writer(path, text, calls):
+    def make():
+        calls.append(text)
+        path.write_text(text)
+        return str(path)
+
+    return make
+
+
+def test_a_stage_whose_file_is_gone_is_made_again_only_when_needed(tmp_path):
+    ledger, calls = Ledger(tmp_path / "stages.json"), []
+    demos = tmp_path / "demos.txt"
+    out = ledger.run("demos", _writer(demos, "episodes", calls))
+    cell = ledger.run("eval", lambda: {"rate": len(open(need(out)).read()) / 10})
+    assert json.loads((tmp_path / "stages.json").read_text())["demos"]["files"] == {str(demos): fingerprint(demos)}
+    demos.unlink()  # a new machine: only the ledger is left
+    again = Ledger(tmp_path / "stages.json")
+    d = again.run("demos", _writer(demos, "episodes", calls))
+    assert isinstance(d, Redo) and recorded(d) == str(demos)
+    assert again.run("eval", lambda: pytest.fail("a finished stage ran again")) == cell
+    assert calls == ["episodes"] and not demos.exists()  # nothing needed the demonstrations
+    assert again.run("train", lambda: need(d) + need(d)) == 2 * str(demos)  # needed: made again, once
+    assert calls == ["episodes", "episodes"] and demos.read_text() == "episodes"
+    entry = json.loads((tmp_path / "stages.json").read_text())["demos"]
+    assert len(entry["redone_seconds"]) == 1 and entry["files"] == {str(demos): fingerprint(demos)}
+    assert Ledger(tmp_path / "stages.json").run("demos", pytest.fail) == str(demos)  # here again: no Redo
+
+
+def test_a_stage_made_again_differently_is_refused_and_the_ledger_kept(tmp_path):
+    ledger = Ledger(tmp_path / "stages.json")
+    base = tmp_path / "base.txt"
+    ledger.run("base", _writer(base, "weights", []))
+    before = (tmp_path / "stages.json").read_text()
+    base.unlink()
+    r = Ledger(tmp_path / "stages.json").run("base", _writer(base, "other weights", []))
+    with pytest.raises(StageMismatch, match=r"base was made again .* differs .*base.txt \(recorded [0-9a-f]{12}"):
+        need(r)
+    assert (tmp_path / "stages.json").read_text() == before
+
+
+def test_a_ledger_copy_goes_on_in_a_fresh_work_folder(tmp_path):
+    old, fresh, copy = tmp_path / "old", tmp_path / "fresh", tmp_path / "results" / "ledger"
+    old.mkdir()
+    check_simulator(old, ["usb"])
+    ledger = Ledger(old / "stages.json")
+    ledger.run("usb/demos", _writer(old / "demos.txt", "episodes", []))
+    ledger.run("two_pin/demos", _writer(old / "pins.txt", "pins", []))
+    ledger.save_copy(copy, ["usb"])
+    assert set(json.loads((copy / "stages.json").read_text())) == {"usb/demos"}
+    for f in old.iterdir():
+        f.unlink()
+    old.rmdir()  # the machine is gone; the results folder (in git) kept the copy
+    assert import_stages(copy, fresh, "usb") == ["usb/demos"]
+    moved = fresh / "demos.txt"  # the stage now writes into the fresh folder: compared by content, not path
+    r = Ledger(fresh / "stages.json").run("usb/demos", _writer(moved, "episodes", []))
+    assert need(r) == str(moved)
+    assert Ledger(fresh / "stages.json").data["usb/demos"]["files"] == {str(moved): fingerprint(moved)}
+
+
+def test_a_stage_recorded_before_fingerprints_gets_them_while_its_files_are_here(tmp_path):
+    (tmp_path / "base.txt").write_text("weights")
+    (tmp_path / "stages.json").write_text(json.dumps({"base": {"output": str(tmp_path / "base.txt"), "seconds": 3.0}}))
+    assert Ledger(tmp_path / "stages.json").run("base", pytest.fail) == str(tmp_path / "base.txt")
+    entry = json.loads((tmp_path / "stages.json").read_text())["base"]
+    assert entry == {"output": str(tmp_path / "base.txt"), "seconds": 3.0,
+                     "files": {str(tmp_path / "base.txt"): fingerprint(tmp_path / "base.txt")}}
