@@ -106,3 +106,11 @@ def test_a_stage_recorded_before_fingerprints_gets_them_while_its_files_are_here
     entry = json.loads((tmp_path / "stages.json").read_text())["base"]
     assert entry == {"output": str(tmp_path / "base.txt"), "seconds": 3.0,
                      "files": {str(tmp_path / "base.txt"): fingerprint(tmp_path / "base.txt")}}
+
+
+def test_the_copy_beside_the_report_follows_every_finished_stage(tmp_path):
+    copy = tmp_path / "res" / "ledger"
+    ledger = Ledger(tmp_path / "stages.json", copy_to=(copy, ("usb",)))
+    ledger.run("usb/demos", lambda: "d")
+    ledger.run("two_pin/demos", lambda: "p")
+    assert json.loads((copy / "stages.json").read_text()) == {"usb/demos": {"output": "d", "seconds": pytest.approx(0, abs=1)}}

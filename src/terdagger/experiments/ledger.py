@@ -102,8 +102,9 @@ class Ledger:
     written atomically, so no process drops another's stages.
     """
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, copy_to: tuple[Path, tuple[str, ...]] | None = None) -> None:
         self.path = Path(path)
+        self.copy_to = copy_to  # (folder, tasks): keep a copy of those tasks' stages there (save_copy)
         self.data = self._read()
 
     def _read(self) -> dict:
@@ -156,6 +157,8 @@ class Ledger:
             tmp = self.path.with_suffix(f".{os.getpid()}.tmp")
             tmp.write_text(json.dumps(self.data, indent=1, default=str))
             os.replace(tmp, self.path)
+        if self.copy_to is not None:
+            self.save_copy(*self.copy_to)
 
     def seconds(self) -> dict[str, float]:
         self.data = self._read()

@@ -196,7 +196,8 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
     res_dir.mkdir(parents=True, exist_ok=True)
     if not cfg.report_only:
         check_simulator(work, cfg.tasks)
-    ledger = Ledger(work / "stages.json")
+    # a copy of this run's stages beside the report, kept up to date stage by stage: what a new machine needs
+    ledger = Ledger(work / "stages.json", copy_to=None if cfg.report_only else (res_dir / "ledger", cfg.tasks))
     hw = cfg.image_hw or tuple(policy_config(cfg.profile, "base").image_hw)
     ep = cfg.epochs
     ov = cfg.overrides
@@ -356,7 +357,7 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
         summary.setdefault("ci95", {})[task] = {m: e["ci95"] for m, e in evals.items() if e is not None}
         summary.setdefault("seeds", {})[task] = {m: [e["seeds"][0], e["seeds"][-1]] for m, e in evals.items()
                                                  if e is not None}
-    if not cfg.report_only:  # what a fresh machine needs to go on (import_stages): beside the report
+    if not cfg.report_only:  # (stages another process finished meanwhile included)
         ledger.save_copy(res_dir / "ledger", cfg.tasks)
     summary["stage_seconds"] = ledger.seconds()
     summary["training_seconds"] = _training_seconds(ledger.data)
