@@ -1,6 +1,7 @@
 """Copy one task's finished reproduction stages from one work folder into another's ledger.
 
     python scripts/import_stages.py runs/cpu runs/cpu_libccd/cpu --task usb
+    python scripts/import_stages.py results/cpu/ledger runs/cpu --task usb   # a ledger copy, on a new machine
 
 Refused when the task's physics differs between the folders' simulators (``simulator_for``): usb (boxes) may
 move from a native-CCD folder to a libccd one, two_pin (round pins) may not. The imported outputs still point

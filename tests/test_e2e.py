@@ -215,16 +215,15 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     assert "Partial report" in (tmp_path / "res" / "cpu" / "report.md").read_text()
     # a new machine with only the results folder: its ledger copy goes on in a fresh work folder, making again
     # (and checking against the fingerprints) just the files of the stages the work left to do needs
-    from terdagger.experiments.reproduce import import_stages
-
     (tmp_path / "work").rename(tmp_path / "gone")
-    fresh = tmp_path / "fresh"
-    assert "usb/train/base" in import_stages(tmp_path / "res" / "cpu" / "ledger", fresh / "cpu", "usb")
-    ledger = json.loads((fresh / "cpu" / "stages.json").read_text())
+    fresh, copy = tmp_path / "fresh", tmp_path / "res" / "cpu" / "ledger"
+    ledger = json.loads((copy / "stages.json").read_text())
     for name in ("usb/eval/Retrain", "usb/videos/Retrain"):
         del ledger[name]
-    (fresh / "cpu" / "stages.json").write_text(json.dumps(ledger))
-    run(*[a if a != str(tmp_path / "work") else str(fresh) for a in args], "--methods", "Retrain")
+    (copy / "stages.json").write_text(json.dumps(ledger))
+    res = run(*[a if a != str(tmp_path / "work") else str(fresh) for a in args], "--methods", "Retrain",
+              "--resume-from", str(copy))
+    assert f"usb: {len(ledger)} finished stage(s) taken from" in res.stdout
     moved = json.loads((tmp_path / "res" / "cpu" / "summary.json").read_text())
     assert moved["table1"]["usb"]["Retrain"] == rerun["table1"]["usb"]["Retrain"]
     assert moved["table1"]["usb"]["ACT"] == summary["table1"]["usb"]["ACT"]

@@ -130,6 +130,12 @@ def _cmd_reproduce(args) -> int:
         if not field:
             raise ValueError(f"--set needs TYPE.KEY=VALUE (TYPE in act, filic, base, residual), got {key!r}")
         overrides.setdefault(kind, {})[field] = value
+    if args.resume_from is not None:
+        from terdagger.experiments.ledger import import_stages
+
+        for task in args.tasks:
+            names = import_stages(args.resume_from, Path(args.work) / args.profile, task)
+            print(f"{task}: {len(names)} finished stage(s) taken from {args.resume_from}")
     reproduce(ReproduceConfig(tuple(args.tasks), args.profile, str(args.work), str(args.results), args.demos,
                               args.corrections, args.trials, args.detect_episodes, tuple(args.ablation_tasks),
                               workers=args.workers, backend=args.backend, image_hw=args.image_size, epochs=epochs,
@@ -303,6 +309,11 @@ def build_parser(full_train: bool = True) -> argparse.ArgumentParser:
                     help="the recipe's residual config overrides (replace the recipe's; '=' alone: none)")
     rp.add_argument("--report-only", action="store_true",
                     help="run nothing: write the report from the stages finished so far (e.g. while a run goes on)")
+    rp.add_argument("--resume-from", type=Path, default=None, metavar="LEDGER_DIR",
+                    help="first take the asked tasks' finished stages that the work folder lacks from a ledger copy "
+                         "(RESULTS/PROFILE/ledger, kept beside every report): on a new machine the run goes on, "
+                         "making again only the files the stages still to run need, checked against their "
+                         "fingerprints")
     rp.set_defaults(func=_cmd_reproduce)
 
     t = sub.add_parser("tasks", help="list the registered tasks")
