@@ -214,22 +214,32 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     assert not partial["complete"] and set(partial["table1"]["usb"].values()) == {None}
     assert "Partial report" in (tmp_path / "res" / "cpu" / "report.md").read_text()
     # a new machine with only the results folder: its ledger copy goes on in a fresh work folder, making again
-    # (and checking against the fingerprints) just the files of the stages the work left to do needs
+    # (and checking against the fingerprints) just the files of the stages the work left to do needs. Here the
+    # base policy's recorded fingerprint is altered, as if another machine type had trained it: the stages that
+    # needed it are dropped and run again, those that did not (ACT) stay
     (tmp_path / "work").rename(tmp_path / "gone")
     fresh, copy = tmp_path / "fresh", tmp_path / "res" / "cpu" / "ledger"
     ledger = json.loads((copy / "stages.json").read_text())
     for name in ("usb/eval/Retrain", "usb/videos/Retrain"):
         del ledger[name]
+    assert ledger["usb/ter/corrections"]["needs"] == ["usb/train/base"]
+    assert ledger["usb/eval/ACT"]["needs"] == ["usb/train/act"] and ledger["usb/train/act"]["needs"] == ["usb/demos"]
+    (base_ckpt,) = ledger["usb/train/base"]["files"]
+    ledger["usb/train/base"]["files"][base_ckpt] = "0" * 64
     (copy / "stages.json").write_text(json.dumps(ledger))
     res = run(*[a if a != str(tmp_path / "work") else str(fresh) for a in args], "--methods", "Retrain",
               "--resume-from", str(copy))
     assert f"usb: {len(ledger)} finished stage(s) taken from" in res.stdout
+    said = " ".join((res.stdout + res.stderr).split())  # rich wraps long lines
+    assert "usb/train/base was made again" in said and "starting over" in said, said
     moved = json.loads((tmp_path / "res" / "cpu" / "summary.json").read_text())
-    assert moved["table1"]["usb"]["Retrain"] == rerun["table1"]["usb"]["Retrain"]
-    assert moved["table1"]["usb"]["ACT"] == summary["table1"]["usb"]["ACT"]
+    assert moved["table1"]["usb"]["Retrain"] == rerun["table1"]["usb"]["Retrain"]  # the same base in truth
+    assert moved["table1"]["usb"]["ACT"] == summary["table1"]["usb"]["ACT"] and moved["table4"]["usb"]["Base"] is None
     ledger = json.loads((fresh / "cpu" / "stages.json").read_text())
-    remade = {k for k, v in ledger.items() if "redone_seconds" in v}
-    assert remade == {"usb/demos", "usb/train/base", "usb/ter/corrections", "usb/xcorrect/data", "usb/retrain/train"}
+    assert {k for k, v in ledger.items() if "redone_seconds" in v} == {"usb/demos"}  # the same demonstrations
+    assert ledger["usb/train/base"]["replaced"]["files"] == {base_ckpt: "0" * 64}
+    assert "usb/eval/ACT" in ledger and "usb/eval/Base" not in ledger and "usb/eval/TER-DAgger" not in ledger
+    assert {"usb/detect", "usb/ter/corrections", "usb/xcorrect/data", "usb/retrain/train"} <= set(ledger)
     assert not (fresh / "cpu" / "usb" / "act").exists()  # nothing left to do needed ACT
 
 

@@ -12,7 +12,7 @@ import torch
 from terdagger.experiments.ledger import (
     Ledger,
     Redo,
-    StageMismatch,
+    StagesInvalidated,
     check_simulator,
     fingerprint,
     import_stages,
@@ -68,16 +68,31 @@ def test_a_stage_whose_file_is_gone_is_made_again_only_when_needed(tmp_path):
     assert Ledger(tmp_path / "stages.json").run("demos", pytest.fail) == str(demos)  # here again: no Redo
 
 
-def test_a_stage_made_again_differently_is_refused_and_the_ledger_kept(tmp_path):
+def test_a_stage_made_again_differently_drops_just_the_stages_that_needed_it(tmp_path):
+    """demos -> base -> corrections -> eval; act needs demos only. The base remade on "another machine" comes
+    out different: corrections and eval (made from the first base) are dropped, act and demos stay."""
     ledger = Ledger(tmp_path / "stages.json")
-    base = tmp_path / "base.txt"
-    ledger.run("base", _writer(base, "weights", []))
-    before = (tmp_path / "stages.json").read_text()
-    base.unlink()
-    r = Ledger(tmp_path / "stages.json").run("base", _writer(base, "other weights", []))
-    with pytest.raises(StageMismatch, match=r"base was made again .* differs .*base.txt \(recorded [0-9a-f]{12}"):
-        need(r)
-    assert (tmp_path / "stages.json").read_text() == before
+    f = {k: tmp_path / f"{k}.txt" for k in ("demos", "base", "corrections", "act")}
+    demos = ledger.run("demos", _writer(f["demos"], "episodes", []))
+    base = ledger.run("base", lambda: need(demos) and _writer(f["base"], "weights", [])())
+    corr = ledger.run("corrections", lambda: need(base) and _writer(f["corrections"], "takeovers", [])())
+    ledger.run("eval", lambda: {"rate": len(open(need(corr)).read())})
+    ledger.run("act", lambda: need(demos) and _writer(f["act"], "act weights", [])())
+    assert [ledger.data[k].get("needs") for k in ("demos", "base", "corrections", "eval", "act")] == \
+        [None, ["demos"], ["base"], ["corrections"], ["demos"]]
+    assert ledger.dependents("base") == ["corrections", "eval"]
+    first = ledger.data["base"]
+    f["base"].unlink()
+    again = Ledger(tmp_path / "stages.json")
+    r = again.run("base", lambda: need(demos) and _writer(f["base"], "other weights", [])())
+    with pytest.raises(StagesInvalidated, match=r"base was made again .* differs .*base.txt \(recorded [0-9a-f]{12}"
+                                                r".*2 stage\(s\) that needed it were dropped.*corrections, eval") as e:
+        again.run("train", lambda: need(r))
+    assert e.value.dropped == ["corrections", "eval"]
+    data = Ledger(tmp_path / "stages.json").data
+    assert sorted(data) == ["act", "base", "demos"]  # "train" did not finish either
+    assert data["base"]["files"] == {str(f["base"]): fingerprint(f["base"])} != first["files"]
+    assert data["base"]["replaced"] == first and data["base"]["needs"] == ["demos"]
 
 
 def test_a_ledger_copy_goes_on_in_a_fresh_work_folder(tmp_path):

@@ -21,8 +21,19 @@ from typing import Any, Callable
 import numpy as np
 
 
-class StageMismatch(RuntimeError):
-    """A stage made again came out different from the one the ledger's later cells were computed from."""
+class StagesInvalidated(RuntimeError):
+    """A stage made again came out different from the one the ledger's later stages used: those stages (every
+    one that needed it, directly or not) were dropped from the ledger, to be run again. ``reproduce`` catches
+    it and starts its pass over; the stages that did not depend on it (e.g. ACT's cell after a new base policy)
+    stay."""
+
+    def __init__(self, message: str, dropped: list[str]) -> None:
+        super().__init__(message)
+        self.dropped = dropped
+
+
+# the stages running in this process (innermost last), each with the set of stages whose files it needed
+_RUNNING: list[tuple["Ledger", set]] = []
 
 
 def fingerprint(path: str | os.PathLike) -> str:
@@ -85,8 +96,15 @@ class Redo:
 
 
 def need(x):
-    """A stage's output for a stage that uses its files: a :class:`Redo` is made again first."""
-    return x.make() if isinstance(x, Redo) else x
+    """A stage's output for a stage that uses its files: a :class:`Redo` is made again first. The running
+    stage is recorded as needing the stage that made ``x`` (``needs`` in its ledger entry)."""
+    if isinstance(x, Redo):
+        out, maker = x.make(), x.name
+    else:
+        out, maker = x, (_RUNNING[-1][0].maker_of(x) if _RUNNING and x is not None else None)
+    if _RUNNING and maker is not None:
+        _RUNNING[-1][1].add(maker)
+    return out
 
 
 def recorded(x):
@@ -110,6 +128,33 @@ class Ledger:
     def _read(self) -> dict:
         return json.loads(self.path.read_text()) if self.path.exists() else {}
 
+    def maker_of(self, x) -> str | None:
+        """The stage whose output (or one of whose files) ``x`` is: a path, a list of paths, or an output."""
+        paths = [x] if isinstance(x, str) else list(x) if isinstance(x, (list, tuple)) else []
+        for name, entry in self.data.items():
+            if (paths and all(str(p) in entry.get("files", {}) for p in paths)) or entry["output"] == x:
+                return name
+        return None
+
+    def _call(self, fn):
+        """``fn()`` and the stages it needed."""
+        _RUNNING.append((self, set()))
+        try:
+            return fn(), sorted(_RUNNING[-1][1])
+        finally:
+            _RUNNING.pop()
+
+    def dependents(self, name: str) -> list[str]:
+        """Every recorded stage that needed ``name``'s files, directly or through another stage."""
+        found, frontier = set(), [name]
+        while frontier:
+            n = frontier.pop()
+            for k, entry in self.data.items():
+                if n in entry.get("needs", ()) and k not in found:
+                    found.add(k)
+                    frontier.append(k)
+        return sorted(found)
+
     def run(self, name: str, fn, products: Callable[[Any], list[str]] = made_paths):
         """``name``'s output: recorded, or made now by ``fn``; a :class:`Redo` when its files are gone."""
         self.data = self._read()  # another process may have finished it meanwhile
@@ -123,37 +168,52 @@ class Ledger:
             gone = [f for f in self.data[name].get("files", {}) if not Path(f).exists()]
             return Redo(self, name, fn, products, gone) if gone else self.data[name]["output"]
         t0 = time.perf_counter()
-        out = fn()
-        self.record(name, out, time.perf_counter() - t0, {f: fingerprint(f) for f in products(out)})
+        out, needs = self._call(fn)
+        self.record(name, out, time.perf_counter() - t0, {f: fingerprint(f) for f in products(out)},
+                    **({"needs": needs} if needs else {}))
         return out
 
     def redo(self, r: Redo):
-        """Make ``r`` again; refuse (:class:`StageMismatch`) when a file comes out other than recorded."""
+        """Make ``r`` again. When a file comes out other than recorded (another machine type's numerics), the
+        stages that needed it are dropped and :class:`StagesInvalidated` raised: their cells came from the
+        first one and must be made again from this one."""
         t0 = time.perf_counter()
-        out = r.fn()
+        out, needs = self._call(r.fn)
+        seconds = time.perf_counter() - t0
+        self.data = self._read()
         entry = self.data[r.name]
-        made = [fingerprint(f) for f in r.products(out)]  # in order: the work folder may have moved
-        made += ["not made"] * (len(entry["files"]) - len(made))
+        files = {f: fingerprint(f) for f in r.products(out)}
+        made = [*files.values(), *["not made"] * (len(entry["files"]) - len(files))]  # in order: the folder may move
         differ = [f"{f} (recorded {fp[:12]}, now {now[:12]})"
                   for (f, fp), now in zip(entry["files"].items(), made) if now != fp]
+        extra = {"needs": needs} if needs else {}
         if differ:
-            raise StageMismatch(
-                f"{r.name} was made again (its files were gone) and differs from the one the ledger's later stages "
-                f"used: {'; '.join(differ)}. Those stages' cells would mix two different {r.name}s: start a new "
-                f"--work, or remove the stages that depend on it from {self.path}")
+            dropped = self.dependents(r.name)
+            self.drop(dropped)
+            self.record(r.name, out, seconds, files, **extra, replaced=entry)
+            raise StagesInvalidated(
+                f"{r.name} was made again (its files were gone) and differs from the one recorded: "
+                f"{'; '.join(differ)}. The {len(dropped)} stage(s) that needed it were dropped from {self.path} "
+                f"to be run again: {', '.join(dropped) or '-'}", dropped)
         # a path output may have moved with the work folder; any other output (cells) stays as first recorded
-        self.record(r.name, out if isinstance(out, str) else entry["output"], entry["seconds"],
-                    dict(zip(r.products(out), made)),
-                    redone_seconds=[*entry.get("redone_seconds", []), time.perf_counter() - t0])
+        self.record(r.name, out if isinstance(out, str) else entry["output"], entry["seconds"], files,
+                    **extra, redone_seconds=[*entry.get("redone_seconds", []), seconds])
         return out
 
+    def drop(self, names) -> None:
+        self._update(lambda data: {k: v for k, v in data.items() if k not in set(names)})
+
     def record(self, name: str, output, seconds: float, files: dict[str, str] | None = None, **extra) -> None:
+        entry = {"output": output, "seconds": seconds, **({"files": files} if files else {}), **extra}
+        self._update(lambda data: {**data, name: entry})
+
+    def _update(self, change) -> None:
+        """``data = change(data as on disk)``, under an exclusive lock, written atomically (and copied)."""
         import fcntl
 
         with open(self.path.with_suffix(".lock"), "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
-            self.data = self._read()
-            self.data[name] = {"output": output, "seconds": seconds, **({"files": files} if files else {}), **extra}
+            self.data = change(self._read())
             tmp = self.path.with_suffix(f".{os.getpid()}.tmp")
             tmp.write_text(json.dumps(self.data, indent=1, default=str))
             os.replace(tmp, self.path)

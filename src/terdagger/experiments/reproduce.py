@@ -37,6 +37,7 @@ from terdagger.experiments.ledger import (  # noqa: F401  (Ledger & co. are part
     Claim,
     Ledger,
     Redo,
+    StagesInvalidated,
     check_simulator,
     import_stages,
     made_paths,
@@ -174,6 +175,20 @@ FULL = REGIONS  # the paper's four regions: the full TER-DAgger residual
 
 
 def reproduce(cfg: ReproduceConfig, console=None) -> dict:
+    """Run (or continue) every stage of ``cfg`` and write the report (``_reproduce_pass``). A finished stage
+    made again (its files were gone) that comes out different drops the stages that needed it
+    (``StagesInvalidated``): the pass starts over, running them again from the new one."""
+    from rich.console import Console
+
+    console = console or Console()
+    while True:
+        try:
+            return _reproduce_pass(cfg, console)
+        except StagesInvalidated as exc:
+            console.log(f"{exc}: starting over", markup=False, style="bold red")  # names hold [...]
+
+
+def _reproduce_pass(cfg: ReproduceConfig, console) -> dict:
     """Run (or continue) every stage of ``cfg`` and write the report; with ``cfg.report_only`` run nothing and
     report the stages finished so far (unfinished cells are ``None`` in ``summary.json``, "–" in the report).
 
@@ -182,14 +197,11 @@ def reproduce(cfg: ReproduceConfig, console=None) -> dict:
     HG-DAgger, Retrain (each evaluated as soon as it is trained), then the ablation residuals, then videos.
     A session that stops early thus leaves the most important numbers finished.
     """
-    from rich.console import Console
-
     from terdagger.collect import collect
     from terdagger.experiments.detection import detect_eval
     from terdagger.experiments.evaluate import evaluate_policy
     from terdagger.training.profiles import policy_config
 
-    console = console or Console()
     work = Path(cfg.work) / cfg.profile
     res_dir = Path(cfg.results) / cfg.profile
     work.mkdir(parents=True, exist_ok=True)
