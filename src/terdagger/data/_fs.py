@@ -16,15 +16,15 @@ from typing import Any
 TMP_MARKER = ".partial-"  # temporary files are named f"{name}{TMP_MARKER}{uuid}"
 
 
-def write_json_atomic(path: Path, obj: Any, before_replace: Any = None) -> None:
+def write_json_atomic(path: Path, obj: Any, before_replace: Any = None, **dumps: Any) -> None:
     """Write ``obj`` as JSON to ``path``: readers (and a crash) see the old or the new file, never a mix.
 
     Writes a temporary file in the same directory, fsyncs it, ``os.replace``s it over ``path`` and
     fsyncs the directory. ``before_replace`` (a no-arg callable) runs between fsync and replace; tests
-    use it to kill the process there.
+    use it to kill the process there. ``dumps``: ``json.dumps`` options (default: compact).
     """
     tmp = path.with_name(f"{path.name}{TMP_MARKER}{uuid.uuid4().hex}")
-    data = json.dumps(obj, separators=(",", ":")).encode()
+    data = json.dumps(obj, **(dumps or {"separators": (",", ":")})).encode()
     try:
         with open(tmp, "wb") as f:
             f.write(data)

@@ -20,6 +20,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from terdagger.data._fs import write_json_atomic
+
 
 class StagesInvalidated(RuntimeError):
     """A stage made again came out different from the one the ledger's later stages used: those stages (every
@@ -214,9 +216,7 @@ class Ledger:
         with open(self.path.with_suffix(".lock"), "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             self.data = change(self._read())
-            tmp = self.path.with_suffix(f".{os.getpid()}.tmp")
-            tmp.write_text(json.dumps(self.data, indent=1, default=str))
-            os.replace(tmp, self.path)
+            write_json_atomic(self.path, self.data, indent=1, default=str)
         if self.copy_to is not None:
             self.save_copy(*self.copy_to)
 
@@ -233,12 +233,9 @@ class Ledger:
         self.data = self._read()
         mine = {k: v for k, v in self.data.items() if k.split("/", 1)[0] in set(tasks)}
         sim = recorded_simulator(self.path.parent)
-        for name, text in (("stages.json", json.dumps(mine, indent=1, default=str)),
-                           ("simulator.json", json.dumps(sim, indent=1) if sim is not None else None)):
-            if text is not None:
-                tmp = folder / f".{name}.{os.getpid()}.tmp"
-                tmp.write_text(text)
-                os.replace(tmp, folder / name)
+        write_json_atomic(folder / "stages.json", mine, indent=1, default=str)
+        if sim is not None:
+            write_json_atomic(folder / "simulator.json", sim, indent=1)
         return folder / "stages.json"
 
 
