@@ -11,6 +11,7 @@ import pytest
 
 from terdagger.data import EpisodeStore
 from terdagger.experiments.dagger import RoundConfig, _round_inputs, config_from_summary, continue_rounds
+from terdagger.experiments.ledger import machine
 
 CLI = [sys.executable, "-m", "terdagger.cli"]
 TINY = ["--set", "image_hw=48,64", "--set", "cnn_channels=8,8,8", "--set", "d_model=32", "--set", "n_heads=2",
@@ -175,6 +176,8 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     assert 0.0 <= summary["supplementary"]["usb"]["TER-DAgger (paper's recipe)"] <= 1.0
     assert f"usb/ter/recipe/{tag}" in summary["stage_seconds"] and "usb/eval/TER-DAgger" in summary["stage_seconds"]
     assert summary["training_seconds"]["usb/train/base"] > 0  # one epoch, summed from its metrics.csv
+    assert [g["machine"] for g in summary["machines"]] == [machine()]  # every stage ran here
+    assert len(summary["machines"][0]["stages"]) == len(summary["stage_seconds"])
     outcomes = summary["outcomes"]["usb"]["TER-DAgger"]  # every trial ended one way, the residual's clips counted
     assert sum(outcomes[k] for k in ("success", "jam", "timeout", "fault", "policy_fault")) == 1
     assert outcomes["success"] == round(summary["table1"]["usb"]["TER-DAgger"]) and "residual_clips" in outcomes
@@ -182,6 +185,7 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     assert ("failure_lateral_mm_median" in outcomes) == (outcomes["success"] == 0)
     assert ("failure_abs_offset_mm_median" in outcomes) == (outcomes["success"] == 0)
     report = (tmp_path / "res" / "cpu" / "report.md").read_text()
+    assert f"{machine()['cpu']} (" in report and f"{len(summary['stage_seconds'])} stage(s)" in report
     assert "Table 1" in report and "How the evaluation rollouts ended" in report and (tmp_path / "res" / "cpu" / "table1.png").exists()
     assert "TER-DAgger's rounds" in report and "(rounds.png)" in report and (tmp_path / "res" / "cpu" / "rounds.png").exists()
     videos = list((tmp_path / "res" / "cpu" / "videos").glob("usb_TER-DAgger_*.mp4"))

@@ -16,6 +16,7 @@ from terdagger.experiments.ledger import (
     check_simulator,
     fingerprint,
     import_stages,
+    machine,
     need,
     recorded,
 )
@@ -95,6 +96,24 @@ def test_a_stage_made_again_differently_drops_just_the_stages_that_needed_it(tmp
     assert data["base"]["replaced"] == first and data["base"]["needs"] == ["demos"]
 
 
+def test_each_stage_records_its_machine_and_a_differing_remake_names_what_changed(tmp_path):
+    ledger = Ledger(tmp_path / "stages.json")
+    base_file = tmp_path / "base.txt"
+    ledger.run("base", _writer(base_file, "weights", []))
+    here = machine()
+    assert ledger.data["base"]["machine"] == here and here["cores"] >= 1 and here["torch"] == torch.__version__
+    data = json.loads((tmp_path / "stages.json").read_text())
+    data["base"]["machine"] = {**here, "cpu": "Another CPU", "simd": ["avx", "avx2", "avx512f"]}
+    (tmp_path / "stages.json").write_text(json.dumps(data))
+    base_file.unlink()
+    again = Ledger(tmp_path / "stages.json")
+    r = again.run("base", _writer(base_file, "other weights", []))
+    with pytest.raises(StagesInvalidated, match=r"machine changed: cpu Another CPU -> .*simd \['avx', 'avx2', "
+                                                r"'avx512f'\] -> "):
+        again.run("train", lambda: need(r))
+    assert Ledger(tmp_path / "stages.json").data["base"]["machine"] == here  # the remade one's
+
+
 def test_a_ledger_copy_goes_on_in_a_fresh_work_folder(tmp_path):
     old, fresh, copy = tmp_path / "old", tmp_path / "fresh", tmp_path / "results" / "ledger"
     old.mkdir()
@@ -128,4 +147,5 @@ def test_the_copy_beside_the_report_follows_every_finished_stage(tmp_path):
     ledger = Ledger(tmp_path / "stages.json", copy_to=(copy, ("usb",)))
     ledger.run("usb/demos", lambda: "d")
     ledger.run("two_pin/demos", lambda: "p")
-    assert json.loads((copy / "stages.json").read_text()) == {"usb/demos": {"output": "d", "seconds": pytest.approx(0, abs=1)}}
+    usb_only = {"usb/demos": {"output": "d", "seconds": pytest.approx(0, abs=1), "machine": machine()}}
+    assert json.loads((copy / "stages.json").read_text()) == usb_only

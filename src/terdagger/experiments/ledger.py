@@ -10,9 +10,11 @@ copied into the results folder (:meth:`Ledger.save_copy`) is enough to go on wit
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
+import platform
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -68,6 +70,38 @@ def fingerprint(path: str | os.PathLike) -> str:
     else:
         h.update(p.read_bytes())
     return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=1)
+def machine() -> dict:
+    """What a stage ran on, as far as it changes float results: the CPU (model and the vector units BLAS and
+    torch pick kernels by), the thread count, and the numerics libraries' versions. Recorded with each stage,
+    so a remade file that differs from the recorded one (:meth:`Ledger.redo`) can be put down to a machine."""
+    import mujoco
+    import torch
+
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                model = value.strip()
+            elif key.strip() == "flags":
+                flags = set(value.split())
+                break
+    except OSError:  # not Linux
+        pass
+    return {"cpu": model, "simd": sorted(flags & {"avx", "avx2", "fma", "avx512f", "avx512_bf16", "amx_tile"}),
+            "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(), "python": platform.python_version(),
+            "numpy": np.__version__, "torch": torch.__version__, "mujoco": mujoco.__version__}
+
+
+def _machine_change(recorded: dict | None, now: dict) -> str:
+    """How the machine a stage is remade on differs from the one it was recorded on, in words."""
+    if not recorded:
+        return "its machine was not recorded"
+    changed = [f"{k} {recorded.get(k)} -> {now[k]}" for k in now if recorded.get(k) != now[k]]
+    return "machine changed: " + "; ".join(changed) if changed else "same machine type and versions"
 
 
 def made_paths(output) -> list[str]:
@@ -172,7 +206,7 @@ class Ledger:
         t0 = time.perf_counter()
         out, needs = self._call(fn)
         self.record(name, out, time.perf_counter() - t0, {f: fingerprint(f) for f in products(out)},
-                    **({"needs": needs} if needs else {}))
+                    **({"needs": needs} if needs else {}), machine=machine())
         return out
 
     def redo(self, r: Redo):
@@ -188,18 +222,19 @@ class Ledger:
         made = [*files.values(), *["not made"] * (len(entry["files"]) - len(files))]  # in order: the folder may move
         differ = [f"{f} (recorded {fp[:12]}, now {now[:12]})"
                   for (f, fp), now in zip(entry["files"].items(), made) if now != fp]
-        extra = {"needs": needs} if needs else {}
+        extra = {**({"needs": needs} if needs else {}), "machine": machine()}
         if differ:
             dropped = self.dependents(r.name)
             self.drop(dropped)
             self.record(r.name, out, seconds, files, **extra, replaced=entry)
             raise StagesInvalidated(
                 f"{r.name} was made again (its files were gone) and differs from the one recorded: "
-                f"{'; '.join(differ)}. The {len(dropped)} stage(s) that needed it were dropped from {self.path} "
+                f"{'; '.join(differ)} ({_machine_change(entry.get('machine'), machine())}). The {len(dropped)} stage(s) that needed it were dropped from {self.path} "
                 f"to be run again: {', '.join(dropped) or '-'}", dropped)
         # a path output may have moved with the work folder; any other output (cells) stays as first recorded
         self.record(r.name, out if isinstance(out, str) else entry["output"], entry["seconds"], files,
-                    **extra, redone_seconds=[*entry.get("redone_seconds", []), seconds])
+                    **{**extra, "machine": entry.get("machine", machine())},
+                    redone_seconds=[*entry.get("redone_seconds", []), seconds])
         return out
 
     def drop(self, names) -> None:

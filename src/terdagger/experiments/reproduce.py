@@ -373,6 +373,7 @@ def _reproduce_pass(cfg: ReproduceConfig, console) -> dict:
         ledger.save_copy(res_dir / "ledger", cfg.tasks)
     summary["stage_seconds"] = ledger.seconds()
     summary["training_seconds"] = _training_seconds(ledger.data)
+    summary["machines"] = _machines(ledger.data)
     summary["complete"] = all(v is not None for t in ("table1", "table4", "table5", "table6", "supplementary")
                               for rows in summary[t].values() for v in rows.values())
     (res_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
@@ -414,6 +415,19 @@ def _rounds_so_far(out: Path, recipe: TerRecipe) -> list[dict]:
                        "residual": s["residual"], "interventions": s["interventions"],
                        "stage_seconds": s["stage_seconds"]})
     return rounds
+
+
+def _machines(stages: dict) -> list[dict]:
+    """The machines the stages ran on (``ledger.machine``), each with its stages; stages recorded before
+    machines were, under ``None``."""
+    groups: list[dict] = []
+    for name, rec in stages.items():
+        m = rec.get("machine")
+        group = next((g for g in groups if g["machine"] == m), None)
+        if group is None:
+            groups.append(group := {"machine": m, "stages": []})
+        group["stages"].append(name)
+    return groups
 
 
 def _training_seconds(stages: dict) -> dict[str, float]:
@@ -667,4 +681,11 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
     train_s = summary.get("training_seconds", {})
     L += [f"| {k} | {v:.0f} | " + (f"{train_s[k]:.0f}" if k in train_s else "") + " |"
           for k, v in summary["stage_seconds"].items()]
+    if summary.get("machines"):
+        L += ["", "Machines the stages ran on:", ""]
+        for g in summary["machines"]:
+            m = g["machine"]
+            what = (f"{m['cpu']} ({', '.join(m['simd'])}), {m['cores']} cores, {m['torch_threads']} torch thread(s); "
+                    f"torch {m['torch']}, numpy {m['numpy']}, mujoco {m['mujoco']}" if m else "not recorded")
+            L.append(f"- {what}: {len(g['stages'])} stage(s)")
     return "\n".join(L) + "\n"
