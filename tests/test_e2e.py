@@ -187,6 +187,9 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     report = (tmp_path / "res" / "cpu" / "report.md").read_text()
     assert f"{machine()['cpu']} (" in report and f"{len(summary['stage_seconds'])} stage(s)" in report
     assert "Table 1" in report and "How the evaluation rollouts ended" in report and (tmp_path / "res" / "cpu" / "table1.png").exists()
+    by_y = summary["by_socket_y"]["usb"]["TER-DAgger"]  # the one trial, in the bin of its seed's socket
+    assert sum(by_y["trials"]) == 1 and sum(by_y["successes"]) == outcomes["success"]
+    assert "## Success by socket position" in report and (tmp_path / "res" / "cpu" / "by_socket_y.png").exists()
     assert "TER-DAgger's rounds" in report and "(rounds.png)" in report and (tmp_path / "res" / "cpu" / "rounds.png").exists()
     videos = list((tmp_path / "res" / "cpu" / "videos").glob("usb_TER-DAgger_*.mp4"))
     assert videos and f"(videos/{videos[0].name})" in report

@@ -45,6 +45,7 @@ from terdagger.experiments.ledger import (  # noqa: F401  (Ledger & co. are part
     recorded,
     recorded_simulator,
 )
+from terdagger.experiments.positions import FAR_OFF_MM, markdown_table, plot_success_by_socket_y, success_by_socket_y
 from terdagger.runtime import TERMINATIONS
 
 METHODS = ("ACT", "FILIC", "HG-DAgger", "Retrain", "Finetune", "TER-DAgger")
@@ -366,6 +367,8 @@ def _reproduce_pass(cfg: ReproduceConfig, console) -> dict:
             for rnd in ter["rounds"][1:]:  # round 1's corrections are the row above
                 summary["interventions"][task][f"TER-DAgger round {rnd['round']}"] = rnd["interventions"]
         summary.setdefault("outcomes", {})[task] = {m: _outcomes(e) for m, e in evals.items() if e is not None}
+        summary.setdefault("by_socket_y", {})[task] = {m: success_by_socket_y(task, e) for m, e in evals.items()
+                                                       if e is not None}
         summary.setdefault("ci95", {})[task] = {m: e["ci95"] for m, e in evals.items() if e is not None}
         summary.setdefault("seeds", {})[task] = {m: [e["seeds"][0], e["seeds"][-1]] for m, e in evals.items()
                                                  if e is not None}
@@ -379,6 +382,7 @@ def _reproduce_pass(cfg: ReproduceConfig, console) -> dict:
     (res_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     plot_table1(summary, res_dir / "table1.png")
     plot_rounds(summary, res_dir / "rounds.png")
+    plot_success_by_socket_y(summary["by_socket_y"], res_dir / "by_socket_y.png")
     (res_dir / "report.md").write_text(report_markdown(summary, res_dir))
     console.print(f"report: {res_dir / 'report.md'}" + ("" if summary["complete"] else " (partial: rerun to continue)"))
     return summary
@@ -667,6 +671,13 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
                      + (f"{o['failure_lateral_mm_median']:.1f} |" if "failure_lateral_mm_median" in o else " |")
                      + (" {:.1f} / {:.1f} |".format(*o["failure_abs_offset_mm_median"])
                         if "failure_abs_offset_mm_median" in o else " |"))
+    if any(summary.get("by_socket_y", {}).values()):
+        L += ["", "## Success by socket position", "",
+              "The evaluation trials binned by where their seed put the socket along y (the paper's variation), "
+              f"successes / trials per bin [mm]; \"far off\": failures that ended more than {FAR_OFF_MM:.0f} mm from "
+              "the socket's axis (the policy went elsewhere). Figure: [by_socket_y.png](by_socket_y.png).", ""]
+        for t, by_method in summary["by_socket_y"].items():
+            L += [f"**{t}**", "", *markdown_table(by_method), ""]
     videos = sorted((res_dir / "videos").glob("*.mp4")) if (res_dir / "videos").is_dir() else []
     if videos:
         L += ["", "## Videos (front | wrist camera; one success and one failure per method)", ""]

@@ -16,6 +16,7 @@ from __future__ import annotations
 from functools import lru_cache
 
 import gymnasium as gym
+from gymnasium.utils import seeding
 import mujoco
 import numpy as np
 
@@ -39,6 +40,17 @@ def _start_q(task: TaskSpec) -> tuple[float, ...]:
     model = build_model(task)
     pose = np.array([task.socket_x_m, 0.0, task.socket_height_m + task.start_height_m, *Q_NOMINAL])
     return tuple(solve_ik(model, pose, HOME_Q))
+
+
+def draw_socket_y(rng: np.random.Generator, task: TaskSpec) -> float:
+    """The paper's variation: the socket's y uniform in the task's range [m]. An episode's first draw."""
+    return float(rng.uniform(*task.socket_y_range_m))
+
+
+def socket_y_for_seed(task: TaskSpec, seed: int) -> float:
+    """Where ``InsertionEnv.reset(seed=seed)`` puts the socket along y [m], without building the scene (so a
+    finished evaluation's seeds say where each trial's socket was)."""
+    return draw_socket_y(seeding.np_random(seed)[0], task)
 
 
 def workspace_limits(task: TaskSpec) -> SafetyLimits:
@@ -122,8 +134,8 @@ class InsertionEnv(gym.Env):
         if unknown:
             raise ValueError(f"unknown reset options {sorted(unknown)}; valid: socket_y_m, socket_yaw_rad")
         rng, R, m, nom = self.np_random, self.realism, self.model, self._nominal
-        # the paper's variation: socket y uniform in the task's range
-        y = float(options.get("socket_y_m", rng.uniform(*self.task.socket_y_range_m)))
+        y = draw_socket_y(rng, self.task)  # drawn even when an option sets it: the later draws stay the seed's
+        y = float(options.get("socket_y_m", y))
         yaw = float(options.get("socket_yaw_rad", rng.uniform(-R.socket_yaw_rad, R.socket_yaw_rad) if R.socket_yaw_rad else 0.0))
         q_sock = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
         self.socket_pose = np.array([self.task.socket_x_m, y, self.task.socket_height_m, *q_sock])
