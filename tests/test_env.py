@@ -161,3 +161,20 @@ def test_usb_is_bit_identical_under_either_collider():
             env.close()
         np.testing.assert_array_equal(traces[0][0], traces[1][0])
         assert traces[0][1] == traces[1][1] == ending
+
+
+def test_loading_a_policy_after_making_an_environment_does_not_crash():
+    """Regression: Triton (imported by torchvision through torch._dynamo) segfaulted when it came after the
+    first EGL context (its LLVM symbols bound to Mesa's llvmpipe LLVM): a fresh process makes an environment,
+    renders, then imports torchvision and the policies."""
+    import subprocess
+    import sys
+
+    code = ("from terdagger.sim import InsertionEnv\n"
+            "env = InsertionEnv('usb', image_hw=(24, 32))\n"
+            "obs, _ = env.reset(seed=0)\n"
+            "assert obs['front'].std() > 0\n"
+            "import torchvision, terdagger.policies\n"
+            "print('imported after rendering')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and "imported after rendering" in r.stdout, (r.returncode, r.stderr[-2000:])

@@ -11,7 +11,9 @@ read instead of one per camera saves a synchronisation per step.
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
@@ -20,6 +22,16 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 QUALITIES = ("fast", "full")
+
+
+def load_triton_before_gl() -> None:
+    """Import Triton (when installed) before the first GL context. Triton >= 3.7 exports the symbols of the
+    LLVM it links; imported after Mesa's llvmpipe has loaded the system libLLVM (which the first EGL / OSMesa
+    context does), its initialisers bind to that LLVM and the process segfaults. torchvision imports it
+    through ``torch._dynamo``, so without this, making an environment and then loading a policy crashed.
+    Loaded first, both LLVMs coexist (tests/test_render.py checks the order env -> torchvision)."""
+    if "triton" not in sys.modules and importlib.util.find_spec("triton") is not None:
+        import triton  # noqa: F401
 
 
 class CameraRenderer:
@@ -39,6 +51,7 @@ class CameraRenderer:
         self.model = model
         self.height, self.width, self.quality = height, width, quality
         self.cameras = cameras
+        load_triton_before_gl()
         self._gl = mujoco.GLContext(total_w, height)
         self._gl.make_current()
         self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
