@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from terdagger.experiments.positions import markdown_table, plot_success_by_socket_y, success_by_socket_y
+from terdagger.data import EpisodeStore
+from terdagger.experiments.positions import (
+    demos_by_socket_y,
+    markdown_table,
+    plot_success_by_socket_y,
+    success_by_socket_y,
+)
 from terdagger.sim import InsertionEnv, get_task, socket_y_for_seed
 
 
@@ -50,11 +56,29 @@ def test_an_evaluation_without_final_states_has_no_far_off_failures():
     assert got["far_off"] == [0] * 5 and sum(got["trials"]) == 3 and sum(got["successes"]) == 1
 
 
+def test_the_demonstrations_are_binned_by_the_seeds_in_their_metas(tmp_path, usb_env):
+    from terdagger.training.synthetic import synthetic_episode
+
+    store, seeds, rng = tmp_path / "d.zarr", [0, 3, 11, 12, 40, 41, 97], np.random.default_rng(0)
+    with EpisodeStore.create(store, meta={"task": "usb", "fps": 50}, image_hw=(8, 8)) as s:
+        for seed in seeds:
+            s.add_episode(synthetic_episode(rng, 4, (8, 8)), episode_meta={"seed": seed})
+    expected = [0] * 5
+    for seed in seeds:
+        usb_env.reset(seed=seed)
+        expected[int((1e3 * usb_env.socket_pose[1] + 50) // 20)] += 1
+    got = demos_by_socket_y("usb", store)
+    assert got == {"edges_mm": [-50.0, -30.0, -10.0, 10.0, 30.0, 50.0], "episodes": expected} and max(expected) < 7
+    assert demos_by_socket_y("usb", tmp_path / "gone.zarr") is None and demos_by_socket_y("usb", None) is None
+
+
 def test_the_table_and_the_figure(tmp_path):
     by_method = {"Base": {"edges_mm": [-50.0, 0.0, 50.0], "trials": [3, 2], "successes": [1, 2], "far_off": [2, 0]},
                  "ACT": {"edges_mm": [-50.0, 0.0, 50.0], "trials": [3, 2], "successes": [0, 1]}}
     assert markdown_table(by_method) == ["| method | -50 to +0 | +0 to +50 |", "|---|---|---|",
                                          "| Base | 1 / 3 (2 far off) | 2 / 2 |", "| ACT | 0 / 3 | 1 / 2 |"]
+    demos = {"edges_mm": [-50.0, 0.0, 50.0], "episodes": [4, 6]}
+    assert markdown_table(by_method, demos)[2] == "| *demonstrations (training)* | 4 | 6 |"
     path = plot_success_by_socket_y({"usb": by_method, "two_pin": {}}, tmp_path / "f.png")
     assert path.stat().st_size > 1000
     assert plot_success_by_socket_y({"usb": {}}, tmp_path / "g.png") is None and not (tmp_path / "g.png").exists()

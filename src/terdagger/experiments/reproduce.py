@@ -45,7 +45,13 @@ from terdagger.experiments.ledger import (  # noqa: F401  (Ledger & co. are part
     recorded,
     recorded_simulator,
 )
-from terdagger.experiments.positions import FAR_OFF_MM, markdown_table, plot_success_by_socket_y, success_by_socket_y
+from terdagger.experiments.positions import (
+    FAR_OFF_MM,
+    demos_by_socket_y,
+    markdown_table,
+    plot_success_by_socket_y,
+    success_by_socket_y,
+)
 from terdagger.runtime import TERMINATIONS
 
 METHODS = ("ACT", "FILIC", "HG-DAgger", "Retrain", "Finetune", "TER-DAgger")
@@ -369,6 +375,7 @@ def _reproduce_pass(cfg: ReproduceConfig, console) -> dict:
         summary.setdefault("outcomes", {})[task] = {m: _outcomes(e) for m, e in evals.items() if e is not None}
         summary.setdefault("by_socket_y", {})[task] = {m: success_by_socket_y(task, e) for m, e in evals.items()
                                                        if e is not None}
+        summary.setdefault("demos_by_socket_y", {})[task] = demos_by_socket_y(task, recorded(demos))
         summary.setdefault("ci95", {})[task] = {m: e["ci95"] for m, e in evals.items() if e is not None}
         summary.setdefault("seeds", {})[task] = {m: [e["seeds"][0], e["seeds"][-1]] for m, e in evals.items()
                                                  if e is not None}
@@ -675,9 +682,10 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
         L += ["", "## Success by socket position", "",
               "The evaluation trials binned by where their seed put the socket along y (the paper's variation), "
               f"successes / trials per bin [mm]; \"far off\": failures that ended more than {FAR_OFF_MM:.0f} mm from "
-              "the socket's axis (the policy went elsewhere). Figure: [by_socket_y.png](by_socket_y.png).", ""]
+              "the socket's axis (the policy went elsewhere); the first row: the training demonstrations' sockets. "
+              "Figure: [by_socket_y.png](by_socket_y.png).", ""]
         for t, by_method in summary["by_socket_y"].items():
-            L += [f"**{t}**", "", *markdown_table(by_method), ""]
+            L += [f"**{t}**", "", *markdown_table(by_method, summary.get("demos_by_socket_y", {}).get(t)), ""]
     videos = sorted((res_dir / "videos").glob("*.mp4")) if (res_dir / "videos").is_dir() else []
     if videos:
         L += ["", "## Videos (front | wrist camera; one success and one failure per method)", ""]
