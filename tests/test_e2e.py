@@ -176,8 +176,11 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     assert 0.0 <= summary["supplementary"]["usb"]["TER-DAgger (paper's recipe)"] <= 1.0
     assert f"usb/ter/recipe/{tag}" in summary["stage_seconds"] and "usb/eval/TER-DAgger" in summary["stage_seconds"]
     assert summary["training_seconds"]["usb/train/base"] > 0  # one epoch, summed from its metrics.csv
-    assert [g["machine"] for g in summary["machines"]] == [machine()]  # every stage ran here
-    assert len(summary["machines"][0]["stages"]) == len(summary["stage_seconds"])
+    def no_threads(m):  # (torch's thread count is each stage's own: the CLI sets it)
+        return {k: v for k, v in m.items() if k != "torch_threads"}
+
+    assert all(no_threads(g["machine"]) == no_threads(machine()) for g in summary["machines"])  # all ran here
+    assert sum(len(g["stages"]) for g in summary["machines"]) == len(summary["stage_seconds"])
     outcomes = summary["outcomes"]["usb"]["TER-DAgger"]  # every trial ended one way, the residual's clips counted
     assert sum(outcomes[k] for k in ("success", "jam", "timeout", "fault", "policy_fault")) == 1
     assert outcomes["success"] == round(summary["table1"]["usb"]["TER-DAgger"]) and "residual_clips" in outcomes
@@ -185,7 +188,7 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     assert ("failure_lateral_mm_median" in outcomes) == (outcomes["success"] == 0)
     assert ("failure_abs_offset_mm_median" in outcomes) == (outcomes["success"] == 0)
     report = (tmp_path / "res" / "cpu" / "report.md").read_text()
-    assert f"{machine()['cpu']} (" in report and f"{len(summary['stage_seconds'])} stage(s)" in report
+    assert f"{machine()['cpu']} (" in report
     assert "Table 1" in report and "How the evaluation rollouts ended" in report and (tmp_path / "res" / "cpu" / "table1.png").exists()
     by_y = summary["by_socket_y"]["usb"]["TER-DAgger"]  # the one trial, in the bin of its seed's socket
     assert sum(by_y["trials"]) == 1 and sum(by_y["successes"]) == outcomes["success"]

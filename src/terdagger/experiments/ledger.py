@@ -72,11 +72,18 @@ def fingerprint(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
-@functools.lru_cache(maxsize=1)
 def machine() -> dict:
     """What a stage ran on, as far as it changes float results: the CPU (model and the vector units BLAS and
-    torch pick kernels by), the thread count, and the numerics libraries' versions. Recorded with each stage,
-    so a remade file that differs from the recorded one (:meth:`Ledger.redo`) can be put down to a machine."""
+    torch pick kernels by), torch's thread count now, and the numerics libraries' versions. Recorded with each
+    stage, so a remade file that differs from the recorded one (:meth:`Ledger.redo`) can be put down to a
+    machine."""
+    import torch
+
+    return {**_fixed_machine(), "torch_threads": torch.get_num_threads()}
+
+
+@functools.lru_cache(maxsize=1)
+def _fixed_machine() -> dict:
     import mujoco
     import torch
 
@@ -92,8 +99,8 @@ def machine() -> dict:
     except OSError:  # not Linux
         pass
     return {"cpu": model, "simd": sorted(flags & {"avx", "avx2", "fma", "avx512f", "avx512_bf16", "amx_tile"}),
-            "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(), "python": platform.python_version(),
-            "numpy": np.__version__, "torch": torch.__version__, "mujoco": mujoco.__version__}
+            "cores": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
+            "torch": torch.__version__, "mujoco": mujoco.__version__}
 
 
 def _machine_change(recorded: dict | None, now: dict) -> str:
