@@ -16,7 +16,7 @@ done
 .venv/bin/terdagger reproduce --tasks $TASKS --ablation-tasks two_pin --profile "$PROFILE" --work "$WORK" \
   --results "$WORK/results_all" --report-only > /dev/null
 cp -r "$ALL"/report.md "$ALL"/summary.json "$ALL"/table1.png "$ALL"/detection "$ALL"/videos "$OUT"/
-if [ -f "$ALL/rounds.png" ]; then cp "$ALL/rounds.png" "$OUT/"; fi
+for fig in rounds.png by_socket_y.png; do if [ -f "$ALL/$fig" ]; then cp "$ALL/$fig" "$OUT/"; fi; done
 .venv/bin/python -c "
 import sys
 from terdagger.experiments.ledger import Ledger
