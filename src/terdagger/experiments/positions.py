@@ -26,8 +26,7 @@ def _bins(task: str, seeds, n_bins: int) -> tuple[np.ndarray, np.ndarray]:
 def success_by_socket_y(task: str, evaluation: dict, n_bins: int = 5) -> dict:
     """``evaluation`` (an ``EvalResult.to_json()``) binned by its trials' socket y: ``edges_mm`` (``n_bins`` equal
     bins over the task's range), ``trials``, ``successes`` and ``far_off`` per bin: the failures that ended more
-    than ``FAR_OFF_MM`` from the socket's axis (the policy went elsewhere, beyond what a residual bounded to
-    a few centimetres can mend)."""
+    than ``FAR_OFF_MM`` from the socket's axis (the policy went elsewhere)."""
     edges_mm, bin_of = _bins(task, evaluation["seeds"], n_bins)
     ok = np.asarray(evaluation["success"], dtype=bool)
     lateral_mm = np.asarray(evaluation.get("final_lateral_mm") or np.full(len(ok), np.nan), dtype=float)
