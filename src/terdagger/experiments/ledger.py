@@ -229,18 +229,19 @@ class Ledger:
         made = [*files.values(), *["not made"] * (len(entry["files"]) - len(files))]  # in order: the folder may move
         differ = [f"{f} (recorded {fp[:12]}, now {now[:12]})"
                   for (f, fp), now in zip(entry["files"].items(), made) if now != fp]
-        extra = {**({"needs": needs} if needs else {}), "machine": machine()}
+        now = machine()
+        extra = {**({"needs": needs} if needs else {}), "machine": now}
         if differ:
             dropped = self.dependents(r.name)
             self.drop(dropped)
             self.record(r.name, out, seconds, files, **extra, replaced=entry)
             raise StagesInvalidated(
                 f"{r.name} was made again (its files were gone) and differs from the one recorded: "
-                f"{'; '.join(differ)} ({_machine_change(entry.get('machine'), machine())}). The {len(dropped)} stage(s) that needed it were dropped from {self.path} "
-                f"to be run again: {', '.join(dropped) or '-'}", dropped)
+                f"{'; '.join(differ)} ({_machine_change(entry.get('machine'), now)}). The {len(dropped)} stage(s) "
+                f"that needed it were dropped from {self.path} to be run again: {', '.join(dropped) or '-'}", dropped)
         # a path output may have moved with the work folder; any other output (cells) stays as first recorded
         self.record(r.name, out if isinstance(out, str) else entry["output"], entry["seconds"], files,
-                    **{**extra, "machine": entry.get("machine", machine())},
+                    **{**extra, "machine": entry.get("machine", now)},
                     redone_seconds=[*entry.get("redone_seconds", []), seconds])
         return out
 

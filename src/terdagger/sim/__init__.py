@@ -4,7 +4,14 @@ Importing this package registers the environments ``terdagger/Insertion-<task>-v
 """
 
 from terdagger.sim import render as _render  # noqa: F401  (sets MUJOCO_GL before mujoco creates a context)
-from terdagger.sim.env import CONTROL_STEPS_PER_ACTION, POLICY_DT_S, Q_NOMINAL, InsertionEnv, make_env, socket_y_for_seed
+from terdagger.sim.env import (
+    CONTROL_STEPS_PER_ACTION,
+    POLICY_DT_S,
+    Q_NOMINAL,
+    InsertionEnv,
+    make_env,
+    socket_y_for_seed,
+)
 from terdagger.sim.robot import SimRobot, solve_ik
 from terdagger.sim.tasks import Hole, Realism, TaskSpec, get_task, register_task, task_names
 

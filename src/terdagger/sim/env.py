@@ -16,9 +16,9 @@ from __future__ import annotations
 from functools import lru_cache
 
 import gymnasium as gym
-from gymnasium.utils import seeding
 import mujoco
 import numpy as np
+from gymnasium.utils import seeding
 
 from terdagger.control import ImpedanceGains, SafetyLimits
 from terdagger.geometry import quat_conj, quat_exp, quat_mul, quat_rotate, quat_to_mat, validate_pose

@@ -29,7 +29,7 @@ def load_triton_before_gl() -> None:
     LLVM it links; imported after Mesa's llvmpipe has loaded the system libLLVM (which the first EGL / OSMesa
     context does), its initialisers bind to that LLVM and the process segfaults. torchvision imports it
     through ``torch._dynamo``, so without this, making an environment and then loading a policy crashed.
-    Loaded first, both LLVMs coexist (tests/test_render.py checks the order env -> torchvision)."""
+    Loaded first, both LLVMs coexist (tests/test_env.py checks the order env -> torchvision)."""
     if "triton" not in sys.modules and importlib.util.find_spec("triton") is not None:
         import triton  # noqa: F401
 
