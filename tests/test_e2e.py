@@ -176,6 +176,9 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     assert 0.0 <= summary["supplementary"]["usb"]["TER-DAgger (paper's recipe)"] <= 1.0
     assert f"usb/ter/recipe/{tag}" in summary["stage_seconds"] and "usb/eval/TER-DAgger" in summary["stage_seconds"]
     assert summary["training_seconds"]["usb/train/base"] > 0  # one epoch, summed from its metrics.csv
+    # the recipe's training time: every round's residuals' epochs (the ledger's wall time is one run's)
+    assert all(r["training_s"] > 0 for r in rounds)
+    assert summary["training_seconds"][f"usb/ter/recipe/{tag}"] == pytest.approx(sum(r["training_s"] for r in rounds))
 
     def no_threads(m):  # (torch's thread count is each stage's own: the CLI sets it)
         return {k: v for k, v in m.items() if k != "torch_threads"}

@@ -369,7 +369,8 @@ def _reproduce_pass(cfg: ReproduceConfig, console) -> dict:
                                           if stats is not None}
         if not recipe.is_paper:  # (while the recipe runs: the rounds finished so far)
             ter = evals.get("TER-DAgger") or {"rounds": _rounds_so_far(recipe_dir, recipe)}
-            summary.setdefault("ter_rounds", {})[task] = ter["rounds"] or None
+            summary.setdefault("ter_rounds", {})[task] = [  # (training time read now: it spans every session's run)
+                r | {"training_s": _epoch_seconds(r["residual"])} for r in ter["rounds"]] or None
             for rnd in ter["rounds"][1:]:  # round 1's corrections are the row above
                 summary["interventions"][task][f"TER-DAgger round {rnd['round']}"] = rnd["interventions"]
         summary.setdefault("outcomes", {})[task] = {m: _outcomes(e) for m, e in evals.items() if e is not None}
@@ -441,20 +442,41 @@ def _machines(stages: dict) -> list[dict]:
     return groups
 
 
-def _training_seconds(stages: dict) -> dict[str, float]:
-    """Per training stage, its epochs' summed time from ``metrics.csv`` beside the checkpoint: unlike the ledger's
-    wall time (the run that finished the stage), it includes the epochs of earlier, resumed runs."""
+def _epoch_seconds(checkpoints) -> float | None:
+    """The summed epoch times in ``metrics.csv`` beside each checkpoint (one path or a list): unlike a wall time,
+    it counts the epochs of every run, resumed ones included (validation and checkpoints excluded). None: no
+    metrics found."""
     import csv
 
-    out = {}
-    for name, rec in stages.items():
-        ckpt = rec.get("output")
-        if not isinstance(ckpt, str) or not ckpt.endswith(".pt"):
-            continue
+    total, found = 0.0, False
+    for ckpt in [checkpoints] if isinstance(checkpoints, str) else checkpoints:
         metrics = Path(ckpt).parent / "metrics.csv"
         if metrics.exists():
             with open(metrics, newline="") as f:
-                out[name] = float(sum(float(r["epoch_s"]) for r in csv.DictReader(f) if r.get("epoch_s")))
+                total += sum(float(r["epoch_s"]) for r in csv.DictReader(f) if r.get("epoch_s"))
+            found = True
+    return total if found else None
+
+
+def _stage_checkpoints(output) -> list[str]:
+    """The checkpoints a stage trained: its output when that is one, else (a TER-DAgger recipe) every round's
+    residual(s)."""
+    if isinstance(output, str):
+        return [output] if output.endswith(".pt") else []
+    if isinstance(output, dict) and output.get("rounds"):
+        return [c for r in output["rounds"] for c in ([r["residual"]] if isinstance(r["residual"], str)
+                                                      else r["residual"])]
+    return []
+
+
+def _training_seconds(stages: dict) -> dict[str, float]:
+    """Per training stage (and recipe), its epochs' summed time (``_epoch_seconds``): the ledger's wall time is
+    only the run that finished the stage."""
+    out = {}
+    for name, rec in stages.items():
+        seconds = _epoch_seconds(_stage_checkpoints(rec.get("output")))
+        if seconds is not None:
+            out[name] = seconds
     return out
 
 
@@ -628,14 +650,16 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
     if rounds:
         L += ["", "## TER-DAgger's rounds", "", "Success of base + that round's residual(s) over the evaluation "
               "trials; round r >= 2 was collected by rolling out round r-1's (in a partial report: the rounds "
-              "finished so far; Table 1 takes the last).", "",
-              "| task | round | success | interventions | false alarms | rollouts |", "|---|---|---|---|---|---|"]
+              "finished so far; Table 1 takes the last). Residual training: the round's residuals' summed epoch "
+              "times, over every run that trained them.", "",
+              "| task | round | success | interventions | false alarms | rollouts | residual training [min] |",
+              "|---|---|---|---|---|---|---|"]
         for t, rs in rounds.items():
             for r in rs:
-                st = r["interventions"]
+                st, train_s = r["interventions"], r.get("training_s")
                 L.append(f"| {t} | {r['round']} | {100 * r['rate']:.0f} % [{100 * r['ci95'][0]:.0f}, "
                          f"{100 * r['ci95'][1]:.0f}] | {st['interventions']} | {st['oracle_false_alarms']} | "
-                         f"{st['rollouts']} |")
+                         f"{st['rollouts']} | " + ("" if train_s is None else f"{train_s / 60:.0f}") + " |")
         if (res_dir / "rounds.png").exists():
             L += ["", "![TER-DAgger by round](rounds.png)"]
     L += ["", "## Table 4", "", "| method | " + " | ".join(tasks) + " |",
