@@ -13,6 +13,8 @@ for task in $TASKS; do
   cp "$WORK/results_$task/$PROFILE"/detection/* "$ALL/detection/" 2>/dev/null || true
   cp "$WORK/results_$task/$PROFILE"/videos/* "$ALL/videos/" 2>/dev/null || true
 done
+# diagnostics kept beside the report ($OUT/diagnostics/README.md): the report links them
+if [ -f "$OUT/diagnostics/README.md" ]; then cp -r "$OUT/diagnostics" "$ALL/"; fi
 .venv/bin/terdagger reproduce --tasks $TASKS --ablation-tasks two_pin --profile "$PROFILE" --work "$WORK" \
   --results "$WORK/results_all" --report-only > /dev/null
 cp -r "$ALL"/report.md "$ALL"/summary.json "$ALL"/table1.png "$ALL"/detection "$ALL"/videos "$OUT"/
