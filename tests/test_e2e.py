@@ -51,6 +51,11 @@ def test_tiny_loop_end_to_end(tmp_path):
     summary = json.loads(next((tmp_path / "round").glob("round_*.json")).read_text())
     assert summary["interventions"]["interventions"] == 1 and summary["eval"]["seeds"] == [100_000]
     assert 0.0 <= summary["success_rate"] <= 1.0
+    # terdagger eval of base + that residual, with the chunk seams blended (chunk 10, n_exec 5: seams at 5, 10)
+    run("eval", "--task", "usb", "--policy", str(ckpt), "--residual", summary["residual"], "--episodes", "1",
+        "--max-steps", "12", "--seam-blend-steps", "3", "--out", str(tmp_path / "eval.json"))
+    ev = json.loads((tmp_path / "eval.json").read_text())
+    assert ev["seam_blend_steps"] == 3 and ev["seeds"] == [100_000] and ev["steps"] == [12]
     # a second run resumes: nothing is collected or trained again
     run("dagger", "--task", "usb", "--policy", str(ckpt), "--out", str(tmp_path / "round"), "--corrections", "1",
               "--threshold", "-1", "--residual-epochs", "1", "--eval-episodes", "1", "--eval-max-steps", "15", *TINY)

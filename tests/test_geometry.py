@@ -71,3 +71,19 @@ def test_validate_pose_errors(pose, match):
 
 def test_validate_pose_accepts_either_sign():
     G.validate_pose([0.1, 0, 0, -1, 0, 0, 0])
+
+
+def test_pose_interp_matches_scipy_slerp():
+    from scipy.spatial.transform import Slerp
+
+    rng = np.random.default_rng(7)
+    for qa, qb in zip(random_quats(10, 8), random_quats(10, 9)):
+        a = np.concatenate([rng.uniform(-1, 1, 3), qa])
+        b = np.concatenate([rng.uniform(-1, 1, 3), -qb if rng.random() < 0.5 else qb])  # either sign of b
+        s = np.linspace(0.0, 1.0, 7)
+        ours = G.pose_interp(a, b, s)
+        np.testing.assert_allclose(ours[:, :3], a[:3] + s[:, None] * (b[:3] - a[:3]), atol=1e-12)
+        ref = Slerp([0.0, 1.0], to_scipy(np.stack([qa, qb])))(s)  # scipy takes the short way too
+        np.testing.assert_allclose(G.quat_to_mat(ours[:, 3:]), ref.as_matrix(), atol=1e-10)
+        np.testing.assert_allclose(ours[0], a, atol=1e-12)  # starts at a, on a's sign
+        np.testing.assert_allclose(G.pose_interp(a, b, 0.5), ours[3], atol=1e-12)  # a scalar fraction: one pose

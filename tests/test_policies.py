@@ -292,6 +292,18 @@ def test_base_runner_receding_horizon(stores):
     assert fz == [None, 0, 1, 2, 100, 101, 102]
     with pytest.raises(ValueError, match="n_exec"):
         BasePolicyRunner(pol, n_exec=n + 1)
+    # seam blending: the new chunk's first B poses lean on what the old chunk predicted for the same steps
+    blended = BasePolicyRunner(pol, n_exec=n_exec, seam_blend_steps=2)
+    calls.clear()
+    xs = [blended.step(obs)[0][0] for _ in range(7)]
+    # step 3: old chunk 0's element 3 (x = 3) vs new chunk 1's element 0 (x = 100), w = 1/3; step 4: 4 vs 101, w = 2/3
+    np.testing.assert_allclose(xs, [0, 1, 2, 3 + (100 - 3) / 3, 4 + 2 * (101 - 4) / 3, 102,
+                                    103 + (200 - 103) / 3])
+    blended.reset()  # a reset forgets the old chunk: nothing to blend with
+    calls.clear()
+    assert blended.step(obs)[0][0] == 0
+    with pytest.raises(ValueError, match="seam_blend_steps"):
+        BasePolicyRunner(pol, n_exec=n_exec, seam_blend_steps=n - n_exec + 1)
 
 
 def test_posterior_and_reconstruct(stores):

@@ -63,7 +63,8 @@ def _cmd_eval(args) -> int:
     with Progress() as prog:
         bar = prog.add_task(f"eval {args.task}", total=args.episodes)
         res = evaluate_policy(args.task, args.policy, args.residual, args.episodes, args.seed0, args.workers,
-                              progress=lambda: prog.advance(bar), max_steps=args.max_steps)
+                              progress=lambda: prog.advance(bar), max_steps=args.max_steps,
+                              seam_blend_steps=args.seam_blend_steps)
     lo, hi = res.ci95
     Console().print(f"{args.task}: success {100 * res.rate:.1f} % ({sum(res.success)}/{len(res.success)}), "
                     f"95 % CI [{100 * lo:.1f}, {100 * hi:.1f}] %; terminations "
@@ -219,6 +220,9 @@ def build_parser(full_train: bool = True) -> argparse.ArgumentParser:
     e.add_argument("--residual", type=Path, nargs="+", default=None,
                    help="residual checkpoint (optional); several: their mean output (an ensemble, not in the paper)")
     e.add_argument("--out", type=Path, default=None, help="write the result JSON here")
+    e.add_argument("--seam-blend-steps", type=int, default=0, metavar="B",
+                   help="blend each new base chunk's first B poses into what the old chunk predicted for them "
+                        "(not in the paper; 0: off). Smooths the target's jump at a re-plan")
     e.set_defaults(func=_cmd_eval)
 
     de = sub.add_parser("detect-eval", help="evaluate the failure detectors (paper Tables 2 and 3)",

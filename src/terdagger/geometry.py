@@ -154,3 +154,15 @@ def orientation_error(q_desired, q) -> np.ndarray:
 
 def pose_from_pos_quat(p, q) -> np.ndarray:
     return np.concatenate([np.asarray(p, dtype=np.float64), np.asarray(q, dtype=np.float64)], axis=-1)
+
+
+def pose_interp(pose_a, pose_b, s) -> np.ndarray:
+    """The pose(s) a fraction ``s`` (scalar or ``(n,)``) of the way from ``pose_a`` to ``pose_b`` (both ``(7,)``):
+    linear in position, slerp in orientation, ``q = exp(s log(q_b q_a^-1)) q_a`` (the short way: ``q_b`` on
+    ``q_a``'s hemisphere). Returns ``(7,)`` or ``(n, 7)``."""
+    a, b = np.asarray(pose_a, dtype=np.float64), np.asarray(pose_b, dtype=np.float64)
+    s = np.asarray(s, dtype=np.float64)[..., None]
+    p = a[:3] + s * (b[:3] - a[:3])
+    r = quat_log(quat_mul(quat_align(b[3:], a[3:]), quat_conj(a[3:])))  # rotation a -> b (world frame)
+    q = quat_mul(quat_exp(s * r), a[3:])
+    return np.concatenate([p, quat_align(q, a[3:])], axis=-1)

@@ -73,20 +73,22 @@ def _residual_label(paths: tuple[str, ...]) -> str | list[str] | None:
     return None if not paths else paths[0] if len(paths) == 1 else list(paths)
 
 
-def make_runner(policy_path: str, residual_path, n_exec: int | None = None, device: str = "cpu"):
-    """Receding-horizon runner; ``n_exec`` defaults to half the chunk (the paper: 50 of 100).
+def make_runner(policy_path: str, residual_path, n_exec: int | None = None, device: str = "cpu",
+                seam_blend_steps: int = 0):
+    """Receding-horizon runner; ``n_exec`` defaults to half the chunk (the paper: 50 of 100);
+    ``seam_blend_steps``: ``BasePolicyRunner``'s (0: the paper's execution).
 
     ``residual_path``: None, one residual checkpoint, or a sequence of them (their mean, ``ResidualEnsemble``).
     """
     from terdagger.policies import BasePolicyRunner, ResidualRunner, load_policy, load_residual
 
     paths = _residual_paths(residual_path)
-    key = (policy_path, paths, n_exec)
+    key = (policy_path, paths, n_exec, seam_blend_steps)
     if key not in _CACHE:
         base = load_policy(policy_path, device)
         n_exec = n_exec or max(1, base.chunk_size // 2)
         res = load_residual(paths, device) if paths else None
-        _CACHE[key] = ResidualRunner(BasePolicyRunner(base, n_exec=n_exec), res)
+        _CACHE[key] = ResidualRunner(BasePolicyRunner(base, n_exec=n_exec, seam_blend_steps=seam_blend_steps), res)
     return _CACHE[key]
 
 
@@ -101,13 +103,13 @@ def make_env_for(task: str, runner):
 
 
 def _trial(args) -> tuple[int, bool, str, int, int, float, float, list[float]]:
-    task, policy_path, residual_path, seed, threads, max_steps = args
+    task, policy_path, residual_path, seed, threads, max_steps, seam_blend_steps = args
     import torch
 
     from terdagger.runtime import run_policy
 
     torch.set_num_threads(threads)
-    runner = make_runner(policy_path, residual_path)
+    runner = make_runner(policy_path, residual_path, seam_blend_steps=seam_blend_steps)
     env = make_env_for(task, runner)
     r = run_policy(env, runner, seed, max_steps=max_steps)
     depth_mm, lateral_mm = (1e3 * float(r.info.get(k, np.nan)) for k in ("insertion_depth_m", "lateral_error_m"))
@@ -117,12 +119,14 @@ def _trial(args) -> tuple[int, bool, str, int, int, float, float, list[float]]:
 
 def evaluate_policy(task: str, policy: str | Path, residual: str | Path | Sequence[str | Path] | None = None,
                     episodes: int = 50, seed0: int = EVAL_SEED0, workers: int = 1, threads: int = 1, progress=None,
-                    max_steps: int | None = None, backend: str = "process") -> EvalResult:
+                    max_steps: int | None = None, backend: str = "process", seam_blend_steps: int = 0) -> EvalResult:
     """Roll out ``policy`` (+ ``residual``: one checkpoint or several, averaged) on ``episodes`` seeds
-    ``seed0, seed0 + 1, ...``."""
+    ``seed0, seed0 + 1, ...``. ``seam_blend_steps > 0`` (not in the paper) blends each new base chunk into the
+    old one (``BasePolicyRunner``); the result then records it in ``extra``."""
     paths = _residual_paths(residual)
-    jobs = [(task, str(policy), paths, seed0 + i, threads, max_steps) for i in range(episodes)]
-    res = EvalResult(task, str(policy), _residual_label(paths), [], [], [], [])
+    jobs = [(task, str(policy), paths, seed0 + i, threads, max_steps, seam_blend_steps) for i in range(episodes)]
+    res = EvalResult(task, str(policy), _residual_label(paths), [], [], [], [],
+                     extra={"seam_blend_steps": seam_blend_steps} if seam_blend_steps else {})
     for seed, ok, term, steps, clips, depth_mm, lateral_mm, offset_mm in parallel_map(_trial, jobs, workers, backend):
         res.seeds.append(seed)
         res.success.append(ok)

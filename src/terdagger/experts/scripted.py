@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from terdagger.geometry import quat_align, quat_exp, quat_log, quat_mul, quat_conj, validate_pose
+from terdagger.geometry import pose_interp, validate_pose
 
 PHASE_APPROACH, PHASE_SETTLE, PHASE_INSERT, PHASE_REPOSITION = 0, 1, 2, 3
 PHASE_NAMES = {PHASE_APPROACH: "approach", PHASE_SETTLE: "settle", PHASE_INSERT: "insert", PHASE_REPOSITION: "reposition"}
@@ -23,12 +23,7 @@ PHASE_NAMES = {PHASE_APPROACH: "approach", PHASE_SETTLE: "settle", PHASE_INSERT:
 def interpolate_poses(start: np.ndarray, end: np.ndarray, n: int) -> np.ndarray:
     """``n`` poses from ``start`` (exclusive) to ``end`` (inclusive): linear in position, slerp in orientation."""
     start, end = validate_pose(start, "start"), validate_pose(end, "end")
-    s = np.linspace(0.0, 1.0, n + 1)[1:, None]  # (n, 1)
-    p = start[:3] + s * (end[:3] - start[:3])
-    q_end = quat_align(end[3:], start[3:])
-    r = quat_log(quat_mul(q_end, quat_conj(start[3:])))  # rotation start -> end (world frame)
-    q = quat_mul(quat_exp(s * r), start[3:])
-    return np.concatenate([p, quat_align(q, start[3:])], axis=1)
+    return pose_interp(start, end, np.linspace(0.0, 1.0, n + 1)[1:])
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from terdagger.geometry import pose_interp
 from terdagger.policies.checkpoint import PolicyModel, build_model, load_model
 from terdagger.policies.config import ChunkPolicyConfig, PolicyConfig, ResidualConfig
 from terdagger.policies.errors import ObservationError, PolicyOutputError
@@ -293,14 +294,28 @@ class BasePolicyRunner:
     predicted for the *current* step (to compare with ``obs["ee_wrench"]``): element ``k-1`` of the
     chunk queried ``k`` steps ago; at a re-query step it comes from the previous chunk. It is ``None``
     for act / filic and at the very first step after :meth:`reset` (nothing was predicted for it).
+
+    ``seam_blend_steps`` (not in the paper; 0 = off, the paper's execution): a new chunk need not start where
+    the old one was heading, and the target then jumps at the seam (the J^T impedance law turns a vertical
+    jump into a sideways one: ``results/cpu/libccd/diagnostics/README.md``). With ``B > 0`` the first ``B``
+    poses of each new chunk are blended with what the old chunk predicted for the same steps (its poses
+    ``n_exec .. n_exec + B - 1``, which it has when ``n_exec + B <= chunk_size``)::
+
+        A_i = (1 - w_i) A_old,i + w_i A_new,i,   w_i = (i + 1) / (B + 1),   i = 0 .. B - 1
+
+    positions linearly, orientations along the geodesic (slerp). ``pred_wrench`` is not blended.
     """
 
-    def __init__(self, policy: PolicyHandle, n_exec: int = 50) -> None:
+    def __init__(self, policy: PolicyHandle, n_exec: int = 50, seam_blend_steps: int = 0) -> None:
         cfg = policy._require_chunk("BasePolicyRunner")
         if not isinstance(n_exec, int) or not 1 <= n_exec <= cfg.chunk_size:
             raise ValueError(f"n_exec must be an int in [1, chunk_size={cfg.chunk_size}], got {n_exec!r}")
+        if not isinstance(seam_blend_steps, int) or not 0 <= seam_blend_steps <= cfg.chunk_size - n_exec:
+            raise ValueError(f"seam_blend_steps must be an int in [0, chunk_size - n_exec = {cfg.chunk_size - n_exec}] "
+                             f"(the old chunk's poses past n_exec it blends with), got {seam_blend_steps!r}")
         self.policy = policy
         self.n_exec = n_exec
+        self.seam_blend_steps = seam_blend_steps
         self.reset()
 
     def reset(self) -> None:
@@ -308,12 +323,16 @@ class BasePolicyRunner:
         self.k = 0  # steps executed from the current chunk
         self.t = 0  # steps since reset
         self.queried = False  # whether the last step queried the policy
+        self._old_tail: np.ndarray | None = None  # the old chunk's poses for the new chunk's first steps
 
     def step(self, obs: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray | None]:
         pred_wrench = None
         if self.chunk is None or self.k >= self.n_exec:
-            if self.chunk is not None and self.chunk.wrenches is not None:
-                pred_wrench = self.chunk.wrenches[self.k - 1].copy()  # previous chunk's prediction for now
+            old = self.chunk
+            if old is not None and old.wrenches is not None:
+                pred_wrench = old.wrenches[self.k - 1].copy()  # previous chunk's prediction for now
+            self._old_tail = (old.poses[self.k:self.k + self.seam_blend_steps]
+                              if old is not None and self.seam_blend_steps else None)
             self.chunk = self.policy.predict_chunk(obs)
             self.k = 0
             self.queried = True
@@ -322,6 +341,8 @@ class BasePolicyRunner:
             if self.chunk.wrenches is not None:
                 pred_wrench = self.chunk.wrenches[self.k - 1].copy()
         action = self.chunk.poses[self.k].copy()
+        if self._old_tail is not None and self.k < len(self._old_tail):
+            action = pose_interp(self._old_tail[self.k], action, (self.k + 1) / (len(self._old_tail) + 1))
         self.k += 1
         self.t += 1
         return action, pred_wrench
