@@ -6,9 +6,9 @@
 Runs base + residual from each seed (as ``terdagger eval`` does) and finds the first step at which the TCP is less
 than ``--contact-mm`` above its aligned pose at the socket top (privileged, ``env.target_tcp_pose``). Over the
 ``--window`` steps before it, it reports the largest downward step of the executed target along z [mm] and whether
-it came at one of the base policy's chunk boundaries (every ``execute_steps`` steps the base re-plans; the new
-chunk need not start where the old one was heading), the TCP's x and y offset from the socket axis at that step
-[mm] (socket frame), and the largest |x| over the window. The J^T impedance law shapes no inertia, so a vertical
+it came at one of the base policy's chunk boundaries (every ``n_exec`` steps the base re-plans; the new chunk
+need not start where the old one was heading), the TCP's x and y offset from the socket axis on arrival [mm]
+(socket frame), and the largest |x| over the window. The J^T impedance law shapes no inertia, so a vertical
 target step pushes the TCP sideways in x (``scripts/impedance_coupling.py``); a plug more than the capture range
 (``TaskSpec.capture_range_m``) off when it arrives jams. One JSON line per seed, then a summary line.
 """

@@ -33,6 +33,7 @@ from terdagger.experiments.dagger import (
     rollout_stats,
     train_or_resume,
 )
+from terdagger.experiments.evaluate import _residual_paths  # (one checkpoint or several -> a tuple)
 from terdagger.experiments.ledger import (  # noqa: F401  (Ledger & co. are part of this module's interface)
     Claim,
     Ledger,
@@ -449,7 +450,7 @@ def _epoch_seconds(checkpoints) -> float | None:
     import csv
 
     total, found = 0.0, False
-    for ckpt in [checkpoints] if isinstance(checkpoints, str) else checkpoints:
+    for ckpt in _residual_paths(checkpoints):
         metrics = Path(ckpt).parent / "metrics.csv"
         if metrics.exists():
             with open(metrics, newline="") as f:
@@ -464,8 +465,7 @@ def _stage_checkpoints(output) -> list[str]:
     if isinstance(output, str):
         return [output] if output.endswith(".pt") else []
     if isinstance(output, dict) and output.get("rounds"):
-        return [c for r in output["rounds"] for c in ([r["residual"]] if isinstance(r["residual"], str)
-                                                      else r["residual"])]
+        return [c for r in output["rounds"] for c in _residual_paths(r["residual"])]
     return []
 
 
