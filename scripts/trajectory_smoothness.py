@@ -53,9 +53,9 @@ def store_parts(store: EpisodeStore):
     """``(part name, action, ee_pose, is a base rollout)`` of every episode of a store."""
     kind = store.meta.get("kind")
     for i in range(len(store)):
-        ep = store.get_episode(i)
-        if "n_rollout" in store.episode_meta(i):  # a corrections store
-            b, h = _split(ep, store.episode_meta(i))
+        ep, meta = store.get_episode(i), store.episode_meta(i)
+        if "n_rollout" in meta:  # a corrections store
+            b, h = _split(ep, meta)
             yield "rollout", b["action"], b["ee_pose"], True
             yield "human", h["action"], h["ee_pose"], False
         elif kind == "corrected":
