@@ -323,3 +323,20 @@ def test_reproduce_skips_an_ablation_variant_another_process_holds(tmp_path):
     run(*args)  # the claim is free now: this run does the one variant left
     summary = json.loads((tmp_path / "res" / "cpu" / "summary.json").read_text())
     assert summary["complete"] and 0.0 <= summary["table5"]["usb"]["Post-editing"] <= 1.0
+    # a new machine with only the ledger copy, one variant still to do: --part ablations makes again the main
+    # part's stages that variant needs (demonstrations, base, corrections), each checked against its fingerprint
+    copy = tmp_path / "res" / "cpu" / "ledger"
+    ledger = json.loads((copy / "stages.json").read_text())
+    for name in ("usb/ter/data/n20_pre-post", "usb/ter/train/n20_pre-post", "usb/eval/TER[pre-post,N=20]"):
+        del ledger[name]
+    (copy / "stages.json").write_text(json.dumps(ledger))
+    (tmp_path / "work").rename(tmp_path / "gone")
+    fresh = [a if a != str(tmp_path / "work") else str(tmp_path / "fresh") for a in args]
+    run(*fresh, "--part", "ablations", "--resume-from", str(copy))
+    ledger = json.loads((tmp_path / "fresh" / "cpu" / "stages.json").read_text())
+    assert {k for k, v in ledger.items() if "redone_seconds" in v} == {"usb/demos", "usb/train/base",
+                                                                        "usb/ter/corrections"}
+    assert not any("replaced" in v for v in ledger.values())  # each came out as recorded
+    assert ledger["usb/ter/data/n20_pre-post"]["needs"] == ["usb/ter/corrections"]
+    summary = json.loads((tmp_path / "res" / "cpu" / "summary.json").read_text())
+    assert summary["complete"] and 0.0 <= summary["table5"]["usb"]["Post-editing"] <= 1.0

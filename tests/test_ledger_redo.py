@@ -149,3 +149,58 @@ def test_the_copy_beside_the_report_follows_every_finished_stage(tmp_path):
     ledger.run("two_pin/demos", lambda: "p")
     usb_only = {"usb/demos": {"output": "d", "seconds": pytest.approx(0, abs=1), "machine": machine()}}
     assert json.loads((copy / "stages.json").read_text()) == usb_only
+
+
+def test_another_parts_stage_is_its_output_none_while_unfinished_and_a_redo_once_its_files_are_gone(tmp_path):
+    """``--part ablations`` reads the main part's stages with ``Ledger.finished``: on a new machine (files gone)
+    it must be able to make the corrections again for a Table 5 / 6 residual, not fail on a missing store."""
+    ledger, calls = Ledger(tmp_path / "stages.json"), []
+    demos = tmp_path / "demos.txt"
+    assert ledger.finished("demos", _writer(demos, "episodes", calls)) is None  # the other part is not done
+    ledger.run("demos", _writer(demos, "episodes", calls))
+    assert Ledger(tmp_path / "stages.json").finished("demos", pytest.fail) == str(demos)
+    demos.unlink()
+    r = Ledger(tmp_path / "stages.json").finished("demos", _writer(demos, "episodes", calls))
+    assert isinstance(r, Redo) and calls == ["episodes"]  # nothing made until a stage needs it
+    assert Ledger(tmp_path / "stages.json").run("train", lambda: need(r)) == str(demos)
+    assert calls == ["episodes", "episodes"] and demos.read_text() == "episodes"
+    assert Ledger(tmp_path / "stages.json").data["train"]["needs"] == ["demos"]
+
+
+def _need_demos(path, start, out_q):
+    import time
+
+    ledger = Ledger(path / "stages.json")
+    demos = path / "demos.txt"
+
+    def make():
+        out_q.put("made")
+        time.sleep(1.0)  # long enough for the other process to ask for it meanwhile
+        demos.write_text("episodes")
+        return str(demos)
+
+    r = ledger.finished("demos", make)
+    start.wait(30)
+    out_q.put(need(r))
+
+
+def test_two_processes_needing_one_gone_stage_make_it_once(tmp_path):
+    """``--part main`` and ``--part ablations`` on a new machine both need the base policy: one makes it, the
+    other waits for it and takes what it made (rather than both writing one checkpoint at once)."""
+    import multiprocessing as mp
+
+    demos = tmp_path / "demos.txt"
+    Ledger(tmp_path / "stages.json").run("demos", _writer(demos, "episodes", []))
+    demos.unlink()
+    ctx = mp.get_context("spawn")
+    start, out_q = ctx.Event(), ctx.Queue()
+    procs = [ctx.Process(target=_need_demos, args=(tmp_path, start, out_q)) for _ in range(2)]
+    for p in procs:
+        p.start()
+    start.set()
+    for p in procs:
+        p.join(60)
+    said = [out_q.get(timeout=5) for _ in range(3)]
+    assert all(p.exitcode == 0 for p in procs)
+    assert sorted(said) == sorted(["made", str(demos), str(demos)])  # made once, both got it
+    assert len(Ledger(tmp_path / "stages.json").data["demos"]["redone_seconds"]) == 1

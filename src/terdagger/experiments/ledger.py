@@ -198,18 +198,29 @@ class Ledger:
                     frontier.append(k)
         return sorted(found)
 
+    def finished(self, name: str, fn, products: Callable[[Any], list[str]] = made_paths):
+        """A stage this process does not run (another process's part): its recorded output, ``None`` while it
+        is unfinished, or a :class:`Redo` (made with ``fn`` if needed) when its files are gone."""
+        self.data = self._read()
+        if name not in self.data:
+            return None
+        entry = self.data[name]
+        if "files" not in entry:  # recorded before files were fingerprinted: while they are here
+            made = products(entry["output"])
+            if made:
+                self.record(name, entry["output"], entry["seconds"], {f: fingerprint(f) for f in made},
+                            **{k: v for k, v in entry.items() if k not in ("output", "seconds")})
+        gone = self._gone(name)
+        return Redo(self, name, fn, products, gone) if gone else self.data[name]["output"]
+
+    def _gone(self, name: str) -> list[str]:
+        return [f for f in self.data[name].get("files", {}) if not Path(f).exists()]
+
     def run(self, name: str, fn, products: Callable[[Any], list[str]] = made_paths):
         """``name``'s output: recorded, or made now by ``fn``; a :class:`Redo` when its files are gone."""
-        self.data = self._read()  # another process may have finished it meanwhile
+        done = self.finished(name, fn, products)  # another process may have finished it meanwhile
         if name in self.data:
-            entry = self.data[name]
-            if "files" not in entry:  # recorded before files were fingerprinted: while they are here
-                made = products(entry["output"])
-                if made:
-                    self.record(name, entry["output"], entry["seconds"], {f: fingerprint(f) for f in made},
-                                **{k: v for k, v in entry.items() if k not in ("output", "seconds")})
-            gone = [f for f in self.data[name].get("files", {}) if not Path(f).exists()]
-            return Redo(self, name, fn, products, gone) if gone else self.data[name]["output"]
+            return done
         t0 = time.perf_counter()
         out, needs = self._call(fn)
         self.record(name, out, time.perf_counter() - t0, {f: fingerprint(f) for f in products(out)},
@@ -219,7 +230,19 @@ class Ledger:
     def redo(self, r: Redo):
         """Make ``r`` again. When a file comes out other than recorded (another machine type's numerics), the
         stages that needed it are dropped and :class:`StagesInvalidated` raised: their cells came from the
-        first one and must be made again from this one."""
+        first one and must be made again from this one. Two processes that need it at once (e.g. ``--part
+        main`` and ``--part ablations`` on a new machine) make it once: the second waits for the first and takes
+        what it made."""
+        import fcntl
+
+        with open(self.path.with_name(f"{r.name.replace('/', '_')}.redo.lock"), "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            self.data = self._read()
+            if r.name in self.data and not self._gone(r.name):  # another process made it meanwhile
+                return self.data[r.name]["output"]
+            return self._redo(r)
+
+    def _redo(self, r: Redo):
         t0 = time.perf_counter()
         out, needs = self._call(r.fn)
         seconds = time.perf_counter() - t0

@@ -228,9 +228,11 @@ def _reproduce_pass(cfg: ReproduceConfig, console) -> dict:
     def stage(name, fn, elsewhere=False, products=made_paths):
         """``name``'s output: run now, recorded, or a ``Redo`` (recorded, files gone: ``need`` makes it again)."""
         mine = {"all": True, "main": not _is_ablation_stage(name), "ablations": _is_ablation_stage(name)}[cfg.part]
-        if cfg.report_only or not mine or elsewhere:  # another process's stage: what the ledger on disk says (None if not done)
+        if cfg.report_only:  # what the ledger on disk says (None if not done)
             ledger.data = ledger._read()
             return ledger.data.get(name, {}).get("output")
+        if not mine or elsewhere:  # another process's stage: None if not done, a Redo if its files are gone
+            return ledger.finished(name, fn, products)
         console.log(f"stage {name}", markup=False)  # names hold [...]: no rich markup
         return ledger.run(name, fn, products)
 
