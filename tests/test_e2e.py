@@ -152,6 +152,31 @@ def _check_human_from(corr, res_store, tmp_path):
                                atol=1e-9)
     with pytest.raises(ValueError, match="human_target"):
         build_residual_store(corr.path, tmp_path / "bad.zarr", human_target="hand")
+    _check_xcorrect_command_target(corr, tmp_path)
+
+
+def _check_xcorrect_command_target(corr, tmp_path):
+    """X_correct's actions against the commands (not in the paper): where the trajectory is not edited they
+    are the source's own commanded positions (the rollout's executed command, the hand's waypoint)."""
+    from terdagger.experiments.dagger import _split, build_corrected_store
+
+    pose = build_corrected_store(corr.path, tmp_path / "xc_pose.zarr", 2)
+    cmd = build_corrected_store(corr.path, tmp_path / "xc_cmd.zarr", 2, action_target="command")
+    assert cmd.meta["action_target"] == "command" and "action_target" not in pose.meta
+    ep_p, ep_c, m = pose.get_episode(0), cmd.get_episode(0), cmd.episode_meta(0)
+    np.testing.assert_array_equal(ep_c["ee_pose"], ep_p["ee_pose"])
+    np.testing.assert_array_equal(ep_c["action"][:, 3:], ep_p["action"][:, 3:])  # orientation: X_correct's
+    b, h = _split(corr.get_episode(0), corr.episode_meta(0))
+    k, s = m["k_star"], m["start"]
+    np.testing.assert_allclose(ep_c["action"][:s, :3], b["action"][:s, :3], atol=1e-12)  # before the edit
+    np.testing.assert_allclose(ep_c["action"][k + 1:-1, :3], h["action"][1:-1, :3], atol=1e-12)  # the human's
+    x_next = np.concatenate([b["ee_pose"][1:, :3], b["ee_pose"][-1:, :3]])
+    lead = b["action"][s:k + 1, :3] - x_next[s:k + 1]  # the edited rows: X_correct's pose + the rollout's lead
+    np.testing.assert_allclose(ep_c["action"][s:k + 1, :3] - ep_p["action"][s:k + 1, :3], lead, atol=1e-12)
+    assert len(h["action"]) > 3 and np.abs(ep_c["action"] - ep_p["action"]).max() > 0
+    with pytest.raises(ValueError, match="action_target"):
+        build_corrected_store(corr.path, tmp_path / "xc_bad.zarr", action_target="hand")
+    assert not (tmp_path / "xc_bad.zarr").exists()
 
 
 def test_reproduce_tiny_end_to_end(tmp_path):

@@ -302,14 +302,25 @@ def build_residual_store(corrections: str | Path, out: str | Path, n_points: int
 
 
 def build_corrected_store(corrections: str | Path, out: str | Path, n_points: int = 20,
-                          human_from: str = DEFAULT_HUMAN_FROM) -> EpisodeStore:
+                          human_from: str = DEFAULT_HUMAN_FROM, action_target: str = "pose") -> EpisodeStore:
     """X_correct = [x_b[0..s-1], edited segment, x_h[1..]] of every correction, as demonstration episodes:
     observation i is the rollout's for i <= k*, the human's (i - k*) after; action i = X_correct[i + 1].
-    ``human_from``: where x_h starts, as in :func:`build_residual_store`."""
+    ``human_from``: where x_h starts, as in :func:`build_residual_store`.
+
+    ``action_target``: ``"pose"`` (the paper: the next pose of X_correct) or ``"command"`` (not in the paper):
+    that pose plus the lead of the command that produced it in the source, position only,
+    ``a_i = X_correct[i + 1] + (c_i - x_{i+1})`` with ``c`` the rollout's executed command or the hand's waypoint
+    (the robot's and the hand's stiffness are equal, 2000 N/m). Away from the edited segment that is the
+    source's own commanded position; the scripted demonstrations' commands lead their poses by ~1 mm into the
+    socket during insertion (the press), which X_correct's next measured pose does not carry.
+    ``scripts/xcorrect_targets.py`` compares the two."""
     _check_human_from(human_from)  # before anything is written
+    if action_target not in ("pose", "command"):
+        raise ValueError(f"action_target must be 'pose' or 'command', got {action_target!r}")
     src = EpisodeStore.open(corrections)
     meta = {"task": src.meta["task"], "fps": 50, "kind": "corrected", "n_points": int(n_points),
-            "corrections": str(corrections), "human_from": human_from}
+            "corrections": str(corrections), "human_from": human_from,
+            **({"action_target": action_target} if action_target != "pose" else {})}
     out_store = EpisodeStore.create(out, meta=meta, image_hw=src.image_hw, exist_ok=True)
     for i in range(len(out_store), len(src)):
         ep = src.get_episode(i)
@@ -321,10 +332,19 @@ def build_corrected_store(corrections: str | Path, out: str | Path, n_points: in
         n = len(rows["ee_pose"])
         assert n == len(X), (n, len(X))
         rows["action"] = np.concatenate([X[1:], X[-1:]])
+        if action_target == "command":
+            rows["action"][:, :3] += np.concatenate([_command_lead(b)[:k + 1], _command_lead(h)[1:]])
         rows.update(intervention=np.zeros(n, bool), phase=np.full(n, PHASE_INSERT, np.int8),
                     source=np.concatenate([np.zeros(k + 1), np.ones(n - k - 1)]).astype(np.int8))
         out_store.add_episode(rows, {"correction": i, "k_star": int(k), "start": int(ct.start)})
     return out_store
+
+
+def _command_lead(part: dict) -> np.ndarray:
+    """``(n, 3)`` how far each step's command leads the pose it produced, ``c_i - x_{i+1}`` [m] (the last step:
+    ``c_i - x_i``)."""
+    x = part["ee_pose"][:, :3]
+    return part["action"][:, :3] - np.concatenate([x[1:], x[-1:]])
 
 
 def build_takeover_store(corrections: str | Path, out: str | Path) -> EpisodeStore:
