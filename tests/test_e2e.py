@@ -285,6 +285,10 @@ def test_reproduce_tiny_end_to_end(tmp_path):
     assert "usb/eval/ACT" in ledger and "usb/eval/Base" not in ledger and "usb/eval/TER-DAgger" not in ledger
     assert {"usb/detect", "usb/ter/corrections", "usb/xcorrect/data", "usb/retrain/train"} <= set(ledger)
     assert not (fresh / "cpu" / "usb" / "act").exists()  # nothing left to do needed ACT
+    # what the report read from files now gone is kept in the ledger: ACT's epoch times (its metrics.csv), the
+    # demonstrations' sockets (made again here, so read again)
+    assert moved["training_seconds"]["usb/train/act"] == summary["training_seconds"]["usb/train/act"]
+    assert moved["demos_by_socket_y"] == summary["demos_by_socket_y"]
 
 
 def test_dagger_round_killed_mid_way_resumes(tmp_path):

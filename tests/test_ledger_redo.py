@@ -204,3 +204,19 @@ def test_two_processes_needing_one_gone_stage_make_it_once(tmp_path):
     assert all(p.exitcode == 0 for p in procs)
     assert sorted(said) == sorted(["made", str(demos), str(demos)])  # made once, both got it
     assert len(Ledger(tmp_path / "stages.json").data["demos"]["redone_seconds"]) == 1
+
+
+def test_a_fact_read_from_a_stages_files_is_kept_for_when_they_are_gone(tmp_path):
+    ledger, f = Ledger(tmp_path / "stages.json"), tmp_path / "metrics.csv"
+    ledger.run("train", _writer(f, "12.5", []))
+
+    def read():
+        return float(f.read_text()) if f.exists() else None
+
+    assert ledger.kept("train", "epoch_seconds", read) == 12.5
+    f.write_text("20.0")  # resumed, more epochs: the files win
+    assert ledger.kept("train", "epoch_seconds", read) == 20.0
+    f.unlink()
+    again = Ledger(tmp_path / "stages.json")
+    assert again.kept("train", "epoch_seconds", read) == 20.0
+    assert again.kept("never ran", "epoch_seconds", read) is None and "never ran" not in again.data

@@ -268,6 +268,20 @@ class Ledger:
                     redone_seconds=[*entry.get("redone_seconds", []), seconds])
         return out
 
+    def kept(self, name: str, key: str, compute: Callable[[], Any]):
+        """A fact a report reads from ``name``'s files (e.g. the epoch times in a checkpoint's ``metrics.csv``):
+        ``compute()`` while the files are here, also kept in the stage's entry under ``key``; the kept value
+        once they are gone (``compute()`` returned None). None for a stage not recorded."""
+        self.data = self._read()
+        if name not in self.data:
+            return None
+        value = compute()
+        if value is None:
+            return self.data[name].get(key)
+        if self.data[name].get(key) != value:
+            self._update(lambda data: {**data, name: {**data[name], key: value}} if name in data else data)
+        return value
+
     def drop(self, names) -> None:
         self._update(lambda data: {k: v for k, v in data.items() if k not in set(names)})
 

@@ -372,21 +372,31 @@ def _reproduce_pass(cfg: ReproduceConfig, console) -> dict:
                                           if stats is not None}
         if not recipe.is_paper:  # (while the recipe runs: the rounds finished so far)
             ter = evals.get("TER-DAgger") or {"rounds": _rounds_so_far(recipe_dir, recipe)}
-            summary.setdefault("ter_rounds", {})[task] = [  # (training time read now: it spans every session's run)
-                r | {"training_s": _epoch_seconds(r["residual"])} for r in ter["rounds"]] or None
+            def round_seconds(rounds=ter["rounds"]):
+                seconds = [_epoch_seconds(r["residual"]) for r in rounds]
+                return None if None in seconds else seconds
+
+            # (training time read now: it spans every session's run; kept in the ledger for when it is gone)
+            kept = ledger.kept(f"{task}/ter/recipe/{recipe.tag()}", "round_epoch_seconds", round_seconds)
+            kept = kept if kept is not None and len(kept) == len(ter["rounds"]) else [None] * len(ter["rounds"])
+            summary.setdefault("ter_rounds", {})[task] = [
+                r | {"training_s": _epoch_seconds(r["residual"]) if s is None else s}
+                for r, s in zip(ter["rounds"], kept)] or None
             for rnd in ter["rounds"][1:]:  # round 1's corrections are the row above
                 summary["interventions"][task][f"TER-DAgger round {rnd['round']}"] = rnd["interventions"]
         summary.setdefault("outcomes", {})[task] = {m: _outcomes(e) for m, e in evals.items() if e is not None}
         summary.setdefault("by_socket_y", {})[task] = {m: success_by_socket_y(task, e) for m, e in evals.items()
                                                        if e is not None}
-        summary.setdefault("demos_by_socket_y", {})[task] = demos_by_socket_y(task, recorded(demos))
+        summary.setdefault("demos_by_socket_y", {})[task] = ledger.kept(
+            f"{task}/demos", "by_socket_y", lambda: demos_by_socket_y(task, recorded(demos))
+        ) if f"{task}/demos" in ledger.data else demos_by_socket_y(task, recorded(demos))
         summary.setdefault("ci95", {})[task] = {m: e["ci95"] for m, e in evals.items() if e is not None}
         summary.setdefault("seeds", {})[task] = {m: [e["seeds"][0], e["seeds"][-1]] for m, e in evals.items()
                                                  if e is not None}
     if not cfg.report_only:  # (stages another process finished meanwhile included)
         ledger.save_copy(res_dir / "ledger", cfg.tasks)
     summary["stage_seconds"] = ledger.seconds()
-    summary["training_seconds"] = _training_seconds(ledger.data)
+    summary["training_seconds"] = _training_seconds(ledger)
     summary["machines"] = _machines(ledger.data)
     summary["complete"] = all(v is not None for t in ("table1", "table4", "table5", "table6", "supplementary")
                               for rows in summary[t].values() for v in rows.values())
@@ -471,12 +481,15 @@ def _stage_checkpoints(output) -> list[str]:
     return []
 
 
-def _training_seconds(stages: dict) -> dict[str, float]:
+def _training_seconds(ledger: Ledger) -> dict[str, float]:
     """Per training stage (and recipe), its epochs' summed time (``_epoch_seconds``): the ledger's wall time is
-    only the run that finished the stage."""
+    only the run that finished the stage. Kept in the stage's ledger entry (``epoch_seconds``), so a report
+    written after the checkpoints are gone (a new machine) still has it."""
     out = {}
-    for name, rec in stages.items():
-        seconds = _epoch_seconds(_stage_checkpoints(rec.get("output")))
+    for name, rec in dict(ledger.data).items():
+        if not _stage_checkpoints(rec.get("output")):
+            continue
+        seconds = ledger.kept(name, "epoch_seconds", lambda o=rec.get("output"): _epoch_seconds(_stage_checkpoints(o)))
         if seconds is not None:
             out[name] = seconds
     return out
@@ -713,9 +726,14 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
         for t, by_method in summary["by_socket_y"].items():
             L += [f"**{t}**", "", *markdown_table(by_method, summary.get("demos_by_socket_y", {}).get(t)), ""]
     videos = sorted((res_dir / "videos").glob("*.mp4")) if (res_dir / "videos").is_dir() else []
-    if videos:
+    filmed = sorted(k for k in summary.get("stage_seconds", {}) if "/videos/" in k)
+    lost = [k for k in filmed if not any(v.stem.startswith(k.replace("/videos/", "_") + "_") for v in videos)]
+    if videos or lost:
         L += ["", "## Videos (front | wrist camera; one success and one failure per method)", ""]
         L += [f"- [{v.stem}](videos/{v.name})" for v in videos]
+        if lost:
+            L += ([""] if videos else []) + [f"Not here: the videos of {len(lost)} stage(s) that filmed them in a work folder since lost (the "
+                  f"ledger keeps their fingerprints; a stage filmed again needs its policy): {', '.join(lost)}."]
     if (res_dir / "diagnostics" / "README.md").is_file():  # experiments beside the reproduction, by scripts/
         L += ["", "## Diagnostics", "", "Experiments and measurements beside the reproduction, each with the script that "
               "produced it: [diagnostics/README.md](diagnostics/README.md)."]
