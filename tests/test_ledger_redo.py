@@ -220,3 +220,36 @@ def test_a_fact_read_from_a_stages_files_is_kept_for_when_they_are_gone(tmp_path
     again = Ledger(tmp_path / "stages.json")
     assert again.kept("train", "epoch_seconds", read) == 20.0
     assert again.kept("never ran", "epoch_seconds", read) is None and "never ran" not in again.data
+
+
+def test_each_stage_made_again_counts_its_own_time_not_its_inputs(tmp_path):
+    """demos -> base -> train, the first two's files gone: train's wall time holds remaking both, but each
+    stage's recorded seconds are its own (the remakes are the enclosing stage's remade_inputs_seconds)."""
+    import time
+
+    def slow(path, seconds, *inputs):
+        def make():
+            for x in inputs:
+                need(x)
+            time.sleep(seconds)
+            path.write_text(path.name)
+            return str(path)
+
+        return make
+
+    ledger = Ledger(tmp_path / "stages.json")
+    demos = ledger.run("demos", slow(tmp_path / "demos.txt", 0.0))
+    base = ledger.run("base", slow(tmp_path / "base.txt", 0.0, demos))
+    for f in ("demos.txt", "base.txt"):
+        (tmp_path / f).unlink()
+    again = Ledger(tmp_path / "stages.json")
+    d = again.run("demos", slow(tmp_path / "demos.txt", 0.6))
+    b = again.run("base", slow(tmp_path / "base.txt", 0.3, d))
+    assert isinstance(b, Redo) and base == recorded(b)
+    again.run("train", slow(tmp_path / "train.txt", 0.1, b))
+    data = Ledger(tmp_path / "stages.json").data
+    assert data["demos"]["redone_seconds"][0] == pytest.approx(0.6, abs=0.15)
+    assert data["base"]["redone_seconds"][0] == pytest.approx(0.3, abs=0.15)
+    assert data["train"]["seconds"] == pytest.approx(0.1, abs=0.15)
+    assert data["train"]["remade_inputs_seconds"] == pytest.approx(0.9, abs=0.2)
+    assert "remade_inputs_seconds" not in data["base"]  # a first run that remade nothing

@@ -36,8 +36,9 @@ class StagesInvalidated(RuntimeError):
         self.dropped = dropped
 
 
-# the stages running in this process (innermost last), each with the set of stages whose files it needed
-_RUNNING: list[tuple["Ledger", set]] = []
+# the stages running in this process (innermost last), each with the set of stages whose files it needed and
+# the seconds spent making those again inside it (not its own time)
+_RUNNING: list[list] = []
 
 
 def fingerprint(path: str | os.PathLike) -> str:
@@ -180,12 +181,17 @@ class Ledger:
         return None
 
     def _call(self, fn):
-        """``fn()`` and the stages it needed."""
-        _RUNNING.append((self, set()))
+        """``fn()``, the stages it needed, and its own seconds: the wall time less the time spent making again
+        the stages it needed (a new machine), which counts as theirs (``redone_seconds``) and as the
+        enclosing stage's ``remade_inputs_seconds``."""
+        t0 = time.perf_counter()
+        _RUNNING.append([self, set(), 0.0])
         try:
-            return fn(), sorted(_RUNNING[-1][1])
+            out = fn()
+            _, needs, inner = _RUNNING[-1]
         finally:
             _RUNNING.pop()
+        return out, sorted(needs), time.perf_counter() - t0 - inner, inner
 
     def dependents(self, name: str) -> list[str]:
         """Every recorded stage that needed ``name``'s files, directly or through another stage."""
@@ -221,10 +227,10 @@ class Ledger:
         done = self.finished(name, fn, products)  # another process may have finished it meanwhile
         if name in self.data:
             return done
-        t0 = time.perf_counter()
-        out, needs = self._call(fn)
-        self.record(name, out, time.perf_counter() - t0, {f: fingerprint(f) for f in products(out)},
-                    **({"needs": needs} if needs else {}), machine=machine())
+        out, needs, seconds, remade = self._call(fn)
+        self.record(name, out, seconds, {f: fingerprint(f) for f in products(out)},
+                    **({"needs": needs} if needs else {}), **({"remade_inputs_seconds": remade} if remade else {}),
+                    machine=machine())
         return out
 
     def redo(self, r: Redo):
@@ -243,9 +249,9 @@ class Ledger:
             return self._redo(r)
 
     def _redo(self, r: Redo):
-        t0 = time.perf_counter()
-        out, needs = self._call(r.fn)
-        seconds = time.perf_counter() - t0
+        out, needs, seconds, inner = self._call(r.fn)
+        if _RUNNING:  # the stage that needed it: all of this was remaking its inputs
+            _RUNNING[-1][2] += seconds + inner
         self.data = self._read()
         entry = self.data[r.name]
         files = {f: fingerprint(f) for f in r.products(out)}
