@@ -25,7 +25,6 @@ from terdagger.data import EpisodeStore
 from terdagger.experiments.dagger import build_corrected_store, train_or_resume
 from terdagger.experiments.evaluate import evaluate_policy
 from terdagger.experiments.ledger import fingerprint
-from terdagger.experiments.stats import wilson_interval
 
 
 def lead_mm(store: EpisodeStore) -> float:
@@ -78,9 +77,7 @@ def main() -> int:
         else:
             ev = evaluate_policy(args.task, ckpt, None, args.trials, workers=args.workers).to_json()
             eval_path.write_text(json.dumps(ev, indent=1))
-        k = int(sum(ev["success"]))
-        lo, hi = wilson_interval(k, len(ev["success"]))
-        row.update(checkpoint=str(ckpt), successes=k, rate=k / len(ev["success"]), ci95=[lo, hi],
+        row.update(checkpoint=str(ckpt), successes=int(sum(ev["success"])), rate=ev["rate"], ci95=ev["ci95"],
                    seeds=[ev["seeds"][0], ev["seeds"][-1]],
                    terminations=dict(Counter(ev["terminations"])))
         report["targets"][target] = row

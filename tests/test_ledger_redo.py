@@ -220,6 +220,8 @@ def test_a_fact_read_from_a_stages_files_is_kept_for_when_they_are_gone(tmp_path
     again = Ledger(tmp_path / "stages.json")
     assert again.kept("train", "epoch_seconds", read) == 20.0
     assert again.kept("never ran", "epoch_seconds", read) is None and "never ran" not in again.data
+    assert again.kept("never ran", "epoch_seconds", lambda: 3.0) == 3.0  # read, not kept: nothing to keep it in
+    assert "never ran" not in Ledger(tmp_path / "stages.json").data
 
 
 def test_each_stage_made_again_counts_its_own_time_not_its_inputs(tmp_path):

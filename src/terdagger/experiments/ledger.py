@@ -276,12 +276,12 @@ class Ledger:
 
     def kept(self, name: str, key: str, compute: Callable[[], Any]):
         """A fact a report reads from ``name``'s files (e.g. the epoch times in a checkpoint's ``metrics.csv``):
-        ``compute()`` while the files are here, also kept in the stage's entry under ``key``; the kept value
-        once they are gone (``compute()`` returned None). None for a stage not recorded."""
+        ``compute()`` while the files are here, also kept in the stage's entry under ``key`` (if it is
+        recorded); the kept value once they are gone (``compute()`` returned None)."""
         self.data = self._read()
-        if name not in self.data:
-            return None
         value = compute()
+        if name not in self.data:
+            return value
         if value is None:
             return self.data[name].get(key)
         if self.data[name].get(key) != value:

@@ -372,24 +372,21 @@ def _reproduce_pass(cfg: ReproduceConfig, console) -> dict:
                                           if stats is not None}
         if not recipe.is_paper:  # (while the recipe runs: the rounds finished so far)
             ter = evals.get("TER-DAgger") or {"rounds": _rounds_so_far(recipe_dir, recipe)}
-            def round_seconds(rounds=ter["rounds"]):
-                seconds = [_epoch_seconds(r["residual"]) for r in rounds]
-                return None if None in seconds else seconds
-
             # (training time read now: it spans every session's run; kept in the ledger for when it is gone)
-            kept = ledger.kept(f"{task}/ter/recipe/{recipe.tag()}", "round_epoch_seconds", round_seconds)
-            kept = kept if kept is not None and len(kept) == len(ter["rounds"]) else [None] * len(ter["rounds"])
+            seconds = [_epoch_seconds(r["residual"]) for r in ter["rounds"]]
+            kept = ledger.kept(f"{task}/ter/recipe/{recipe.tag()}", "round_epoch_seconds",
+                               lambda: None if None in seconds else seconds)
+            if kept is not None and len(kept) == len(seconds):
+                seconds = kept
             summary.setdefault("ter_rounds", {})[task] = [
-                r | {"training_s": _epoch_seconds(r["residual"]) if s is None else s}
-                for r, s in zip(ter["rounds"], kept)] or None
+                r | {"training_s": s} for r, s in zip(ter["rounds"], seconds)] or None
             for rnd in ter["rounds"][1:]:  # round 1's corrections are the row above
                 summary["interventions"][task][f"TER-DAgger round {rnd['round']}"] = rnd["interventions"]
         summary.setdefault("outcomes", {})[task] = {m: _outcomes(e) for m, e in evals.items() if e is not None}
         summary.setdefault("by_socket_y", {})[task] = {m: success_by_socket_y(task, e) for m, e in evals.items()
                                                        if e is not None}
         summary.setdefault("demos_by_socket_y", {})[task] = ledger.kept(
-            f"{task}/demos", "by_socket_y", lambda: demos_by_socket_y(task, recorded(demos))
-        ) if f"{task}/demos" in ledger.data else demos_by_socket_y(task, recorded(demos))
+            f"{task}/demos", "by_socket_y", lambda: demos_by_socket_y(task, recorded(demos)))
         summary.setdefault("ci95", {})[task] = {m: e["ci95"] for m, e in evals.items() if e is not None}
         summary.setdefault("seeds", {})[task] = {m: [e["seeds"][0], e["seeds"][-1]] for m, e in evals.items()
                                                  if e is not None}
@@ -487,9 +484,10 @@ def _training_seconds(ledger: Ledger) -> dict[str, float]:
     written after the checkpoints are gone (a new machine) still has it."""
     out = {}
     for name, rec in dict(ledger.data).items():
-        if not _stage_checkpoints(rec.get("output")):
+        checkpoints = _stage_checkpoints(rec.get("output"))
+        if not checkpoints:
             continue
-        seconds = ledger.kept(name, "epoch_seconds", lambda o=rec.get("output"): _epoch_seconds(_stage_checkpoints(o)))
+        seconds = ledger.kept(name, "epoch_seconds", lambda c=checkpoints: _epoch_seconds(c))
         if seconds is not None:
             out[name] = seconds
     return out
