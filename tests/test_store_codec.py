@@ -291,6 +291,22 @@ def test_an_exception_mid_conversion_leaves_nothing_or_the_old_store(tmp_path: P
 
 
 # ---------------------------------------------------------------------------- metadata and errors
+def test_open_or_create_gives_a_new_store_the_codec_and_an_existing_one_keeps_its_own(tmp_path: Path) -> None:
+    path = tmp_path / "s.zarr"
+    with EpisodeStore.open_or_create(path, meta=META, image_hw=HW, extra_keys=EXTRAS, image_codec="lossless") as s:
+        s.add_episode(episode(3, 0), {"seed": 0})
+    with EpisodeStore.open_or_create(path, meta=META, image_hw=HW, extra_keys=EXTRAS, image_codec="jpeg") as s:
+        assert s.image_codec == ImageCodec("lossless") and len(s) == 1  # resumed, not re-encoded
+        s.add_episode(episode(4, 1), {"seed": 1})
+    with EpisodeStore.open(path) as r:
+        assert len(r) == 2 and np.array_equal(r.get_episode(1)["front"], episode(4, 1)["front"])  # lossless
+    with pytest.raises(StoreError, match="meta"):  # the rest of create(exist_ok=True)'s checks still apply
+        EpisodeStore.open_or_create(path, meta={**META, "seed": 4}, image_hw=HW, extra_keys=EXTRAS)
+    new = EpisodeStore.open_or_create(tmp_path / "n.zarr", meta=META, image_hw=HW, image_codec=ImageCodec("webp", 70))
+    with new:
+        assert new.image_codec == ImageCodec("webp", 70) and root_attrs(new.path)["image_codec"]["quality"] == 70
+
+
 def test_codec_settings_are_recorded(tmp_path: Path) -> None:
     with EpisodeStore.create(tmp_path / "j.zarr", meta=META, image_hw=HW, image_codec=ImageCodec("jpeg", 75)):
         pass

@@ -128,8 +128,7 @@ def collect(
         "realism": asdict(env.realism),
         "expert": asdict(expert),
     }
-    codec = None if Path(out).exists() else image_codec
-    store = EpisodeStore.create(out, meta=meta, image_hw=image_hw, exist_ok=True, image_codec=codec)
+    store = EpisodeStore.open_or_create(out, meta=meta, image_hw=image_hw, image_codec=image_codec)
     done = len(store)
     attempt = 1 + max((store.episode_meta(i).get("attempt", -1) for i in range(done)), default=-1)
     record = record_base_demo if kind == "base" else record_corrective_demo

@@ -231,8 +231,7 @@ def robot_collect(
     }  # fmt: skip
     with session(cfg, image_hw) as s:
         assert s.env is not None  # (a session opened with image_hw has its cameras, so an env)
-        codec = None if Path(out).exists() else DEFAULT_LOSSY  # as `terdagger collect` (a resumed store: its own)
-        store = EpisodeStore.create(out, meta=meta, image_hw=image_hw, exist_ok=True, image_codec=codec)
+        store = EpisodeStore.open_or_create(out, meta=meta, image_hw=image_hw, image_codec=DEFAULT_LOSSY)
         attempt = 1 + max((store.episode_meta(i).get("attempt", -1) for i in range(len(store))), default=-1)
         while len(store) < episodes:
             if attempt >= max_attempts_factor * episodes:

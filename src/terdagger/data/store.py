@@ -359,6 +359,27 @@ class EpisodeStore:
         return cls.open(path, "a")
 
     @classmethod
+    def open_or_create(
+        cls,
+        path: str | os.PathLike[str],
+        meta: Mapping[str, Any],
+        image_hw: tuple[int, int],
+        extra_keys: Mapping[str, StepKey | tuple[int, ...] | int] | None = None,
+        image_codec: ImageCodec | str | None = None,
+    ) -> EpisodeStore:
+        """Open the store at ``path`` for appending, or create it if there is none: a resumable recording's store.
+
+        ``image_codec`` is a *new* store's codec (see :meth:`create`); a store that exists keeps the codec it has
+        whatever ``image_codec`` says. Everything else is :meth:`create` with ``exist_ok``: an existing store
+        must have the same schema, image size, keys and ``meta`` values.
+
+        Raises:
+            StoreError: as :meth:`create`.
+        """
+        codec = None if Path(path).exists() else image_codec  # (None: the existing store's, unchecked)
+        return cls.create(path, meta, image_hw, extra_keys, exist_ok=True, image_codec=codec)
+
+    @classmethod
     def open(cls, path: str | os.PathLike[str], mode: Mode = "r", verify: bool = True) -> EpisodeStore:
         """Open an existing store.
 

@@ -170,9 +170,8 @@ def collect_corrections(cfg: CollectConfig, progress=None, runner=None, env=None
         meta["residual"] = (
             str(cfg.residual) if isinstance(cfg.residual, (str, Path)) else [str(p) for p in cfg.residual]
         )
-    codec = None if Path(cfg.out).exists() else cfg.image_codec  # (None: the existing store's)
-    store = EpisodeStore.create(
-        cfg.out, meta=meta, image_hw=hw, exist_ok=True, extra_keys={"base_action": pose_key()}, image_codec=codec
+    store = EpisodeStore.open_or_create(
+        cfg.out, meta=meta, image_hw=hw, extra_keys={"base_action": pose_key()}, image_codec=cfg.image_codec
     )
     log_path = Path(cfg.out).with_suffix(".rollouts.jsonl")
     log = read_jsonl(log_path)
