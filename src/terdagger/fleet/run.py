@@ -34,8 +34,11 @@ def _thresholds(opts) -> dict[str, float]:
     return resolve_thresholds(opts.policy, opts.task, opts.detector, opts.threshold)
 
 
-def build_fleet(opts, writer=None):
-    """The :class:`~terdagger.fleet.Fleet` of ``opts`` (a ``terdagger.options.FleetOptions``)."""
+def build_fleet(opts, writer=None, thresholds: dict[str, float] | None = None):
+    """The :class:`~terdagger.fleet.Fleet` of ``opts`` (a ``terdagger.options.FleetOptions``).
+
+    ``thresholds``: the detector's thresholds by member, as ``detection.resolve_thresholds`` gives them for
+    ``opts`` (None: resolve them here; :func:`run_fleet` passes the ones it has resolved and recorded)."""
     from terdagger.detect import detector_from_thresholds
     from terdagger.fleet.allocation import make_allocation
     from terdagger.fleet.cell import Cell
@@ -43,16 +46,18 @@ def build_fleet(opts, writer=None):
     from terdagger.policies import BasePolicyRunner, ResidualRunner, load_policy, load_residual
     from terdagger.sim import InsertionEnv
 
-    thresholds = _thresholds(opts)
+    if thresholds is None:
+        thresholds = _thresholds(opts)
     base = load_policy(opts.policy, "cpu", expect_type=None)
     if not hasattr(base.config, "chunk_size"):
         raise UsageError(f"--policy {opts.policy} is a {base.type!r} policy, not a base (chunk) policy")
     residual = load_residual([str(p) for p in opts.residual]) if opts.residual else None
     n_exec = max(1, base.chunk_size // 2)
+    h, w = base.config.image_hw
     cells = []
     for i in range(opts.robots):
         runner = ResidualRunner(BasePolicyRunner(base, n_exec=n_exec), residual)
-        env = InsertionEnv(opts.task, image_hw=tuple(base.config.image_hw))
+        env = InsertionEnv(opts.task, image_hw=(h, w))
         detector = detector_from_thresholds(opts.detector, thresholds)
         cells.append(Cell(i, env, runner, detector, max_steps=opts.max_steps, teleop_speed_m_s=opts.teleop_speed_m_s))
     sim = opts.humans if opts.sim_human else 0
@@ -105,7 +110,7 @@ def run_fleet(opts, stop: threading.Event | None = None, on_url=None) -> dict:
         raise UsageError(f"--out {out} holds a fleet run already: choose a new folder")
     thresholds = _thresholds(opts)  # before anything is written
     out.mkdir(parents=True, exist_ok=True)
-    fleet = build_fleet(opts)
+    fleet = build_fleet(opts, thresholds=thresholds)
     fleet_meta = {
         "robots": opts.robots,
         "humans": opts.humans,
