@@ -94,14 +94,20 @@ def make_runner(
     ``seam_blend_steps``: ``BasePolicyRunner``'s (0: the paper's execution).
 
     ``residual_path``: None, one residual checkpoint, or a sequence of them (their mean, ``ResidualEnsemble``).
+    Checkpoints may be published files (``.safetensors``, ``terdagger.policies.published``): the loaders read both.
     """
-    from terdagger.policies import BasePolicyRunner, ResidualRunner, load_policy, load_residual
+    from terdagger.policies import BasePolicyRunner, ChunkPolicyConfig, ResidualRunner, load_policy, load_residual
+    from terdagger.policies.errors import CheckpointMismatchError
 
     paths = _residual_paths(residual_path)
     # keyed by the files' fingerprints: a checkpoint rewritten at the same path is loaded again
     key = (file_fingerprint(policy_path), tuple(file_fingerprint(p) for p in paths), n_exec, seam_blend_steps)
     if key not in _CACHE:
         base = load_policy(policy_path, device)
+        if not isinstance(base.config, ChunkPolicyConfig):
+            raise CheckpointMismatchError(
+                f"{policy_path}: holds a {base.type!r} policy; the base must be a chunk policy (act, filic, base)"
+            )
         n_exec = n_exec or max(1, base.chunk_size // 2)
         res = load_residual(paths, device) if paths else None
         _CACHE[key] = ResidualRunner(BasePolicyRunner(base, n_exec=n_exec, seam_blend_steps=seam_blend_steps), res)

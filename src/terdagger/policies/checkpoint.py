@@ -12,6 +12,7 @@
 Loading is ``weights_only=True`` (no pickled code runs). Every mismatch (not a checkpoint, another
 schema version, another policy type, another config) raises :class:`CheckpointError` with the reason.
 Version 1 checkpoints are migrated on reading (:func:`migrate_v1`; CHANGELOG.md says what changed).
+A published ``.safetensors`` file (weights only, ``terdagger.policies.published``) reads through the same checks.
 """
 
 from __future__ import annotations
@@ -120,14 +121,20 @@ def save_checkpoint(
 
 
 def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """The raw checkpoint dict, after checking that it is one of ours and of this schema version."""
+    """The raw checkpoint dict, after checking that it is one of ours and of this schema version. A
+    ``.safetensors`` path is a published file (``terdagger.policies.published``), read into the same dict."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # torch raises several types for corrupt / foreign files
-        raise CheckpointError(f"{path}: not a readable torch checkpoint ({type(exc).__name__}: {exc})") from exc
+    if path.suffix == ".safetensors":
+        from terdagger.policies.published import read_published  # (it imports this module)
+
+        ckpt = read_published(path)
+    else:
+        try:
+            ckpt = torch.load(path, map_location=map_location, weights_only=True)
+        except Exception as exc:  # torch raises several types for corrupt / foreign files
+            raise CheckpointError(f"{path}: not a readable torch checkpoint ({type(exc).__name__}: {exc})") from exc
     if not isinstance(ckpt, dict) or ckpt.get("schema") != SCHEMA:
         raise CheckpointError(
             f"{path}: not a terdagger policy checkpoint (expected schema {SCHEMA!r}, "
