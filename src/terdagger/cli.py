@@ -5,6 +5,7 @@
     terdagger collect       record scripted demonstrations into an episode store
     terdagger train         train a policy (act, filic, base, residual)
     terdagger eval          success rate of a base (+ residual) policy over seeded trials
+    terdagger publish       a base (+ residuals) as a published folder: safetensors weights and a manifest
     terdagger detect-eval   evaluate the failure detectors (Tables 2 and 3), save the thresholds
     terdagger dagger        TER-DAgger rounds: corrections, residual data, residual, evaluation
     terdagger reproduce     the paper's simulation experiments end to end (resumable)
@@ -18,9 +19,9 @@
     terdagger fleet         N cells supervised by M humans, allocation policies, web dashboard, fleet metrics
 
 Each option's name, default and help is written once, in its dataclass: ``terdagger.options`` (demo, tasks,
-collect, train, eval, detect-eval) and ``terdagger.experiments.config`` (dagger: ``RoundOptions``, reproduce:
-``ReproduceOptions``). A user error (``terdagger.errors``) is one line on stderr and exit status 2; an internal
-error keeps its traceback. Importing this module imports neither torch nor MuJoCo.
+collect, train, eval, publish, detect-eval, ...) and ``terdagger.experiments.config`` (dagger: ``RoundOptions``,
+reproduce: ``ReproduceOptions``). A user error (``terdagger.errors``) is one line on stderr and exit status 2; an
+internal error keeps its traceback. Importing this module imports neither torch nor MuJoCo.
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ from terdagger.options import (
     ExportOptions,
     FleetOptions,
     ImportOptions,
+    PublishOptions,
     RobotOptions,
     StoreOptions,
     TasksOptions,
@@ -149,31 +151,36 @@ def _cmd_eval(opts: EvalOptions) -> int:
     from rich.console import Console
 
     from terdagger.experiments.evaluate import evaluate_policy
+    from terdagger.policies.published import resolve_eval_inputs
     from terdagger.progress import progress_bar
 
-    residual = [str(p) for p in opts.residual] or None
+    # a published folder: the base, residual(s) and eval options its manifest names (sha256-checked)
+    inputs = resolve_eval_inputs(opts.policy, opts.residual, opts.seam_blend_steps)
+    residual = [str(p) for p in inputs.residual] or None
     with progress_bar(None, f"eval {opts.task}", opts.episodes) as advance:
         res = evaluate_policy(
             opts.task,
-            opts.policy,
+            inputs.policy,
             residual,
             opts.episodes,
             opts.seed0,
             opts.workers,
             progress=advance,
             max_steps=opts.max_steps,
-            seam_blend_steps=opts.seam_blend_steps,
+            seam_blend_steps=inputs.seam_blend_steps,
             sealed=opts.sealed,
             batch=opts.batch,
         )
+    if inputs.manifest is not None:
+        res.extra["published"] = str(inputs.manifest)
     if opts.sealed:
         from terdagger.experiments.evaluate import _residual_paths
         from terdagger.experiments.sealed import configuration_id, log_sealed
 
         conf = configuration_id(
-            opts.policy,
+            inputs.policy,
             _residual_paths(residual),
-            {"max_steps": opts.max_steps, "seam_blend_steps": opts.seam_blend_steps},
+            {"max_steps": opts.max_steps, "seam_blend_steps": inputs.seam_blend_steps},
         )
         entry = log_sealed(
             opts.sealed_log,
@@ -197,6 +204,29 @@ def _cmd_eval(opts: EvalOptions) -> int:
     if opts.out:
         opts.out.parent.mkdir(parents=True, exist_ok=True)
         opts.out.write_text(json.dumps(res.to_json(), indent=1))
+    return 0
+
+
+def _cmd_publish(opts: PublishOptions) -> int:
+    _need_file(opts.policy, "checkpoint")
+    for path in opts.residual:
+        _need_file(path, "residual checkpoint")
+    if opts.out.exists() and not opts.out.is_dir():
+        raise UsageError(f"--out {opts.out} is a file, not a folder")
+    from terdagger.policies.published import MANIFEST, publish
+
+    if (opts.out / MANIFEST).exists() and not opts.overwrite:
+        raise UsageError(
+            f"--out {opts.out} already holds a published folder ({MANIFEST}); pass --overwrite to replace it"
+        )
+    with options_checked():  # a --seam-blend-steps the base's chunk has no room for, weights beyond float16
+        pub = publish(opts.out, opts.policy, opts.residual, opts.dtype, opts.seam_blend_steps, opts.overwrite)
+    files = [pub.base, *pub.residuals]
+    mb = sum(f.stat().st_size for f in files) / 1e6
+    print(
+        f"{pub.manifest}: base {pub.base.name}, {len(pub.residuals)} residual(s), {pub.dtype}, {mb:.1f} MB; "
+        f"evaluate with: terdagger eval --task TASK --policy {opts.out}"
+    )
     return 0
 
 
@@ -440,6 +470,9 @@ COMMANDS: dict[str, Command] = {
     ),
     "train": Command(TrainOptions, "train a policy (act, filic, base, residual)", _cmd_train),
     "eval": Command(EvalOptions, "success rate of a base (+ residual) policy over seeded trials", _cmd_eval),
+    "publish": Command(
+        PublishOptions, "a base (+ residuals) as a published folder: safetensors weights, a manifest", _cmd_publish
+    ),
     "detect-eval": Command(
         DetectEvalOptions, "evaluate the failure detectors (paper Tables 2 and 3)", _cmd_detect_eval
     ),

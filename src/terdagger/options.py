@@ -271,8 +271,12 @@ class EvalOptions(RolloutOptions):
     """Roll out a trained policy (optionally with a residual) on N seeds and report the success rate with a 95 %
     Wilson interval."""
 
+    policy: Path
+    """policy checkpoint (.pt), published file (.safetensors), or published folder (DIR or DIR/manifest.json, from
+    `terdagger publish`: its base, residual(s) and eval options)"""
     residual: tuple[Path, ...] = ()
-    """residual checkpoint (optional); several: their mean output (an ensemble, not in the paper)"""
+    """residual checkpoint(s) (.pt or .safetensors; optional); several: their mean output (an ensemble, not in the
+    paper); not with a published folder, which names its own"""
     out: Path | None = None
     """write the result JSON here"""
     sealed: bool = False
@@ -280,9 +284,9 @@ class EvalOptions(RolloutOptions):
     choose nothing on its result"""
     sealed_log: Path = SEALED_LOG
     """where --sealed logs the evaluation"""
-    seam_blend_steps: Annotated[int, tyro.conf.arg(metavar="B")] = 0
+    seam_blend_steps: Annotated[int | None, tyro.conf.arg(metavar="B")] = None
     """blend each new base chunk's first B poses into what the old chunk predicted for them (0: off);
-    smooths the target's jump at a re-plan (not in the paper)"""
+    smooths the target's jump at a re-plan (not in the paper); None: a published folder's, else 0"""
     batch: Annotated[int, tyro.conf.arg(metavar="K")] = 8
     """environments each worker steps in lock-step, one policy call per step on the batch (1: one at a time);
     equals terdagger.experiments.evaluate.DEFAULT_BATCH"""
@@ -291,6 +295,38 @@ class EvalOptions(RolloutOptions):
         super().__post_init__()
         check_at_least(self, 0, "seam_blend_steps")
         check_at_least(self, 1, "batch")
+
+
+PublishDtype = Literal["float32", "float16"]  # terdagger.policies.published.DTYPES
+
+
+@dataclass(frozen=True, kw_only=True)
+class PublishOptions:
+    """Write a base policy and its residual(s) as a published folder (docs/policies.md): weights only, one
+    safetensors file per policy with its type, config and normalisation statistics (no optimiser state), and
+    DIR/manifest.json naming the files, their sha256 and the eval options they need. `terdagger eval --policy DIR`
+    evaluates it. Every file is written atomically, the manifest last.
+
+        terdagger publish --policy runs/usb_base/last.pt --residual runs/usb_round1/residual_TAG/last.pt --out DIR
+        terdagger publish --policy base.pt --residual r0.pt r1.pt --out DIR --dtype float16
+    """
+
+    policy: Path
+    """base policy checkpoint (act, filic or base)"""
+    residual: tuple[Path, ...] = ()
+    """residual checkpoint(s); several: an ensemble, evaluated as their mean"""
+    out: Annotated[Path, tyro.conf.arg(metavar="DIR")]
+    """the published folder (must not hold a manifest.json, unless --overwrite)"""
+    dtype: PublishDtype = "float32"
+    """how the weights are stored: float32 (bit-exact), float16 (half the size; loading casts back to float32;
+    the normalisation statistics stay float32)"""
+    seam_blend_steps: Annotated[int, tyro.conf.arg(metavar="B")] = 0
+    """the eval option --seam-blend-steps the policies are evaluated with, recorded in the manifest"""
+    overwrite: bool = False
+    """replace a published folder already at --out"""
+
+    def __post_init__(self) -> None:
+        check_at_least(self, 0, "seam_blend_steps")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -636,6 +672,8 @@ __all__ = [
     "TrainOptions",
     "RolloutOptions",
     "EvalOptions",
+    "PublishDtype",
+    "PublishOptions",
     "DetectEvalOptions",
     "DatasetFormat",
     "VideoCodec",
