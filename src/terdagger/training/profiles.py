@@ -19,6 +19,7 @@ and trained from scratch on a CPU.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Any
 
 from terdagger.policies.config import POLICY_TYPES, PolicyConfig, ResidualConfig, config_class
 
@@ -45,6 +46,18 @@ def _check_profile(profile: str) -> None:
         raise ValueError(f"unknown profile {profile!r}; valid profiles: {PROFILES}")
 
 
+# The cpu profile's image encoder and transformer sizes, the same for the chunk policies and the residual.
+_CPU_ENCODER: dict[str, Any] = {
+    "image_hw": CPU_IMAGE_HW,
+    "backbone": "small_cnn",
+    "cnn_channels": CPU_CNN,
+    "d_model": 256,
+    "n_heads": 8,
+    "dim_feedforward": 512,
+    "dropout": 0.0,
+}
+
+
 def policy_config(profile: str, policy_type: str) -> PolicyConfig:
     """The policy architecture of ``profile`` for ``policy_type`` (act, filic, base, residual)."""
     _check_profile(profile)
@@ -52,30 +65,8 @@ def policy_config(profile: str, policy_type: str) -> PolicyConfig:
     if profile == "paper":
         return cls()
     if cls is ResidualConfig:
-        return ResidualConfig(
-            image_hw=CPU_IMAGE_HW,
-            backbone="small_cnn",
-            cnn_channels=CPU_CNN,
-            d_model=256,
-            n_heads=8,
-            dim_feedforward=512,
-            n_layers=2,
-            dropout=0.0,
-        )
-    base = cls()
-    return replace(
-        base,
-        image_hw=CPU_IMAGE_HW,
-        backbone="small_cnn",
-        cnn_channels=CPU_CNN,
-        d_model=256,
-        n_heads=8,
-        dim_feedforward=512,
-        n_encoder_layers=2,
-        n_decoder_layers=1,
-        n_vae_encoder_layers=1,
-        dropout=0.0,
-    )
+        return replace(cls(), **_CPU_ENCODER, n_layers=2)
+    return replace(cls(), **_CPU_ENCODER, n_encoder_layers=2, n_decoder_layers=1, n_vae_encoder_layers=1)
 
 
 def train_defaults(profile: str, policy_type: str) -> TrainDefaults:
