@@ -8,6 +8,7 @@ what a program also sets); ``terdagger reproduce`` parses :class:`ReproduceOptio
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal, get_args
@@ -34,6 +35,11 @@ HumanFrom = Literal["insert", "approach"]
 # the approach pose, where the hand is still braking (labelled mm up and sideways against the base; docs/dagger.md).
 HUMAN_FROM: tuple[str, ...] = get_args(HumanFrom)
 DEFAULT_HUMAN_FROM: HumanFrom = "insert"
+
+
+# ``--set TYPE.KEY=VALUE`` is parsed as TypedKeyValues's flat pairs ({"base.d_model": "128"}); ReproduceConfig holds
+# them nested ({"base": {"d_model": "128"}}), so its field has the nested type and TypedKeyValues's parser.
+NestedKeyValues = Annotated[dict[str, dict[str, str]], get_args(TypedKeyValues)[1]]
 
 
 def _check_human_from(human_from: str) -> None:
@@ -174,7 +180,7 @@ class ReproduceConfig:
     """camera image HxW (None: the profile's)"""
     epochs: KindEpochs = field(default_factory=dict)
     """override the epochs of act, filic, base, residual or finetune, e.g. --epochs base=300"""
-    overrides: Annotated[TypedKeyValues, tyro.conf.arg(name="set")] = field(default_factory=dict)
+    overrides: Annotated[NestedKeyValues, tyro.conf.arg(name="set")] = field(default_factory=dict)
     """override a policy config field, e.g. --set base.d_model=128 (held as {TYPE: {KEY: VALUE}})"""
     max_steps: int | None = None
     """cap evaluation rollouts at this many steps (tests)"""
@@ -205,8 +211,9 @@ class ReproduceConfig:
             raise ValueError(f"test_range must be >= 0, got {self.test_range}")
         if self.ter_head not in get_args(ResidualHead):
             raise ValueError(f"ter_head must be one of {get_args(ResidualHead)}, got {self.ter_head!r}")
+        given: Mapping[str, str | dict[str, str]] = self.overrides  # flat TYPE.KEY pairs (the CLI's) or nested
         nested: dict[str, dict[str, str]] = {}
-        for key, value in self.overrides.items():
+        for key, value in given.items():
             if isinstance(value, dict):
                 kind, fields = key, value
             else:
