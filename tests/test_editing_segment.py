@@ -8,8 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
 
-from terdagger.editing import edit_segment, segment_objective
-from terdagger.editing.orientation import _field, _newton_system
+from terdagger.editing import EditingError, edit_segment, segment_objective
+from terdagger.editing.orientation import _field, _newton_system, solve_orientation_chain
 from terdagger.geometry import quat_exp, quat_mul
 
 IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
@@ -407,3 +407,25 @@ def test_bad_input_raises(kwargs, match):
 def test_segment_objective_shape_mismatch():
     with pytest.raises(ValueError, match="same shape"):
         segment_objective(BASE[:2], BASE, TARGET)
+
+
+CHAIN_B = quat_exp(np.array([[0.0, 0.0, 0.1], [0.0, 0.1, 0.2], [0.1, 0.2, 0.3]]))  # (3, 4) free rows
+
+
+@pytest.mark.parametrize(
+    "bad,value",
+    [
+        ("b", np.where(np.arange(12).reshape(3, 4) == 5, np.nan, CHAIN_B)),
+        ("h", np.array([np.nan, 0.0, 0.0, 1.0])),
+        ("alpha", np.nan),
+        ("gamma", np.inf),
+    ],
+)
+@pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning")
+def test_orientation_chain_without_a_finite_objective_names_the_input(bad, value):
+    """``solve_orientation_chain`` does not validate (``edit_segment`` does): a NaN / inf input, which makes every
+    sign pattern's objective NaN, is an EditingError (a ValueError) that names it, not an assert or a None."""
+    args = {"b": CHAIN_B, "h": CHAIN_B[-1], "alpha": 1.0, "beta": 10.0, "gamma": 1.0} | {bad: value}
+    with pytest.raises(EditingError, match=rf"no finite objective .*\({bad} not finite\)") as raised:
+        solve_orientation_chain(**args)
+    assert isinstance(raised.value, ValueError)

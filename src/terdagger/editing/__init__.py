@@ -5,6 +5,7 @@ quaternions in MuJoCo's order. See docs/editing.md.
 """
 
 from terdagger.editing.distance import nearest_point, pose_distance
+from terdagger.editing.errors import EditingError
 from terdagger.editing.residual import apply_residual, pose_residual
 from terdagger.editing.samples import REGIONS, ResidualSamples, residual_samples
 from terdagger.editing.segment import edit_segment, segment_objective
@@ -13,6 +14,7 @@ from terdagger.editing.trajectory import CorrectedTrajectory, correct_trajectory
 __all__ = [
     "REGIONS",
     "CorrectedTrajectory",
+    "EditingError",
     "ResidualSamples",
     "apply_residual",
     "correct_trajectory",

@@ -51,6 +51,7 @@ import numpy as np
 from scipy.linalg import LinAlgError, solveh_banded
 
 from terdagger.editing.chain import chain_least_squares
+from terdagger.editing.errors import EditingError
 from terdagger.geometry import quat_align, quat_conj, quat_exp, quat_mul
 
 _GRAD_TOL = 1e-13  # stop when the largest Riemannian gradient coordinate falls below this (times scale)
@@ -199,6 +200,9 @@ def solve_orientation_chain(b: np.ndarray, h: np.ndarray, alpha: float, beta: fl
 
     Returns:
         ``(n, 4)`` unit quaternions on a consistent (chained) hemisphere; the caller re-signs them.
+
+    Raises:
+        EditingError: no sign pattern has a finite objective (the message says which inputs are not finite).
     """
     chain = chain_align(np.concatenate([b, h[None]], axis=0))  # (n+1, 4)
     dots = np.abs(np.sum(chain[1:] * chain[:-1], axis=-1))  # (n,)  edge j joins rows j-1 and j (j = 1..n)
@@ -215,6 +219,11 @@ def solve_orientation_chain(b: np.ndarray, h: np.ndarray, alpha: float, beta: fl
         value = abs_objective(q, b, h, alpha, beta, gamma)
         if value < best_value:
             best_q, best_value = q, value
-    # validated (finite) inputs give a finite objective, so the first pattern always sets best_q
-    assert best_q is not None, "solve_orientation_chain: every sign pattern's objective is nan"
+    if best_q is None:  # (validated, finite inputs give a finite objective: the first pattern sets best_q)
+        inputs = {"b": b, "h": h, "alpha": alpha, "beta": beta, "gamma": gamma}
+        bad = [name for name, x in inputs.items() if not np.all(np.isfinite(np.asarray(x, dtype=np.float64)))]
+        reason = f"{', '.join(bad)} not finite" if bad else "with finite inputs: a numerical failure"
+        raise EditingError(
+            f"solve_orientation_chain: no finite objective in any of its {2**ambiguous.size} sign pattern(s) ({reason})"
+        )
     return best_q
