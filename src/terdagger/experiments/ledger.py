@@ -39,8 +39,8 @@ LEDGER_VERSION = 2
 
 def fingerprint(path: str | os.PathLike) -> str:
     """sha256 of what a stage made, not of when: an episode store's episode ends, metas and every array; a
-    policy checkpoint's weights and normalisation statistics (its meta holds wall times); any other file's
-    bytes."""
+    policy checkpoint's (or published file's) weights and normalisation statistics (its meta holds wall times);
+    any other file's bytes."""
     p = Path(path)
     h = hashlib.sha256()
     if p.is_dir():
@@ -55,10 +55,13 @@ def fingerprint(path: str | os.PathLike) -> str:
                 h.update(f"{key}{arr.dtype}{arr.shape}".encode())
                 for start in range(0, len(arr), block):
                     h.update(np.ascontiguousarray(arr[start : start + block]).tobytes())
-    elif p.suffix == ".pt":
+    elif p.suffix in (".pt", ".safetensors"):
         import torch
 
-        ckpt = torch.load(p, map_location="cpu", weights_only=True)
+        from terdagger.policies.checkpoint import read_checkpoint
+
+        # a published file (float32) and the checkpoint it came from get the same fingerprint
+        ckpt = torch.load(p, map_location="cpu", weights_only=True) if p.suffix == ".pt" else read_checkpoint(p)
         for group in ("model", "normalizer"):
             for key, value in sorted((ckpt.get(group) or {}).items()):
                 value = value.numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
