@@ -120,13 +120,15 @@ def test_the_stage_graph_follows_the_protocol():
     from terdagger.experiments.reproduce import _evaluate, build_graph
 
     g = build_graph(ReproduceConfig(tasks=("usb",), ablation_tasks=("usb",), videos=False))
-    evals = [s for s in g if s.fn is _evaluate]
+    evals = [s for s in g if s.fn is _evaluate and s.part != "tune"]
     assert all(s.params["sealed"] and s.params["trials"] == 100 for s in evals)
+    assert all(not s.params["sealed"] for s in g if s.fn is _evaluate and s.part == "tune")  # tuning: dev seeds
     table1 = {(s.params["method"], s.seed) for s in evals if s.part == "main"}
     assert table1 == {(m, k) for m in ("Base", "ACT", "FILIC", "HG-DAgger", "Retrain", "Finetune", "TER-DAgger",
                                        "HG-DAgger (aggregated)", "TER-DAgger (paper head)") for k in (0, 1)}
     assert g["usb/s1/ter/corrections"].needs == ("usb/s1/train/base", "usb/s1/detect")  # seed 1's own
-    assert g["usb/s1/train/base"].params["seed"] == 1 and g["usb/s1/train/base"].needs == ("usb/demos",)
+    assert g["usb/s1/train/base"].params["seed"] == 1
+    assert g["usb/s1/train/base"].needs == ("usb/demos", "usb/s0/tune/Base/select")  # seed 0's tuning's choice
     assert g["usb/s0/detect"].params["seed0"] == 100_000  # thresholds from dev seeds
     budget = sorted(s.name for s in evals if s.part == "budget")
     assert budget == sorted(f"usb/s0/test/{m}@{b}" for m in ("TER-DAgger", "HG-DAgger (aggregated)", "Finetune",
@@ -134,7 +136,8 @@ def test_the_stage_graph_follows_the_protocol():
     assert {s.seed for s in g if s.part in ("budget", "ablation")} == {0}
     assert len([s for s in evals if s.part == "ablation"]) == 9  # 6 region subsets + 3 other n_points
     assert g["usb/s0/train/finetune@150"].needs == ("usb/s0/xcorrect/data", "usb/s0/xcorrect/round2/data",
-                                                    "usb/s0/xcorrect/round3/data", "usb/s0/train/base")
+                                                    "usb/s0/xcorrect/round3/data", "usb/s0/tune/Base/chosen",
+                                                    "usb/s0/tune/Finetune/select")  # fmt: skip
     assert g["usb/s0/ter/round3/corrections"].params["seed0"] == 220_000
     outputs = [o for s in g for o in s.outputs]
     assert len(outputs) == len(set(outputs))  # no two stages write one file

@@ -34,9 +34,9 @@ def _args(tmp_path, work="work"):
             "--training-seeds", "2", "--budget-rounds", "2", "--detect-episodes", "2", "--detector", "force",  # no jams
             "--work", str(tmp_path / work),
             "--results", str(tmp_path / "res"), "--image-size", "48x64", "--max-steps", "12", "--no-videos",
-            "--jobs", "2", *[v for t in sets for v in ("--set", t)]]  # fmt: skip
+            "--jobs", "2", "--tune-trials", "2", *[v for t in sets for v in ("--set", t)]]  # fmt: skip
     for kind in ("act", "filic", "base", "residual", "finetune"):
-        args += ["--epochs", f"{kind}=1"]
+        args += ["--epochs", f"{kind}=2"]  # (the tuning's two lengths: 2 epochs and 1)
     return args
 
 
@@ -77,6 +77,13 @@ def test_reproduce_tiny_runs_the_protocol_and_records_it(tmp_path):
         assert cell["rate"] == pytest.approx(np.mean([v["rate"] for v in cell["per_seed"].values()]))
         np.testing.assert_allclose(cell["ci95"], _wilson(sum(pooled), len(pooled)), atol=1e-12)
     assert summary["table1"]["usb"]["Retrain"] == summary["cells"]["usb"]["Retrain"]["rate"]
+    # the tuning: every tuned row tried four configurations on 2 dev seeds and kept one; seed 0's cell is its policy
+    assert summary["protocol"]["tuning"]["dev_seeds"] == [100_000, 100_001]
+    for row, t in summary["tuning"].items():
+        assert len(t["tried"]) == 4 and all(c["dev_trials"] == 2 for c in t["tried"]), row
+        assert [c["epochs"] for c in t["tried"]] == [2, 1, 2, 1]
+    chosen = ledger["stages"]["usb/s0/tune/Retrain/chosen"]
+    assert ledger["stages"]["usb/s0/test/Retrain"]["output"]["policy"] == chosen["output"]["path"]
     # McNemar: TER-DAgger against each baseline over the pooled paired trials, against scipy's binomial test
     ter = [x for k in ("0", "1") for x in summary["cells"]["usb"]["TER-DAgger"]["per_seed"][k]["success"]]
     assert set(summary["mcnemar"]["usb"]) == set(methods) - {"TER-DAgger"}
@@ -124,7 +131,7 @@ def test_reproduce_tiny_runs_the_protocol_and_records_it(tmp_path):
     # (the same weights) meets the test range a second time, and the count says so
     copy = res / "ledger"
     data = json.loads((copy / "stages.json").read_text())
-    for name in ("usb/s0/train/retrain", "usb/s0/test/Retrain"):
+    for name in ("usb/s1/train/retrain", "usb/s1/test/Retrain"):
         del data["stages"][name]
     (copy / "stages.json").write_text(json.dumps(data))
     (tmp_path / "work").rename(tmp_path / "gone")
@@ -132,10 +139,29 @@ def test_reproduce_tiny_runs_the_protocol_and_records_it(tmp_path):
     assert f"usb: {len(data['stages'])} finished stage(s) taken from" in out.stdout
     fresh = json.loads((tmp_path / "fresh" / "cpu" / "stages.json").read_text())["stages"]
     remade = {n for n, e in fresh.items() if "redone_seconds" in e}
-    assert remade == {"usb/demos", "usb/s0/train/base", "usb/s0/ter/corrections", "usb/s0/xcorrect/data"}
+    assert remade == {"usb/demos", "usb/s1/train/base", "usb/s1/ter/corrections", "usb/s1/xcorrect/data"}
     assert not any("replaced" in e for e in fresh.values())  # each came out as recorded
     moved = json.loads((res / "summary.json").read_text())
     assert moved["protocol"]["test_evaluations"]["usb"]["Retrain"] == 2
-    assert moved["cells"]["usb"]["Retrain"]["per_seed"]["0"]["success"] == \
-        summary["cells"]["usb"]["Retrain"]["per_seed"]["0"]["success"]  # fmt: skip
+    assert moved["cells"]["usb"]["Retrain"]["per_seed"]["1"]["success"] == \
+        summary["cells"]["usb"]["Retrain"]["per_seed"]["1"]["success"]  # fmt: skip
     assert moved["cells"]["usb"]["ACT"] == summary["cells"]["usb"]["ACT"]
+    # the published checkpoints (training seed 0's base and TER-DAgger residual): weights only, the same
+    # configuration as the checkpoints they came from, so evaluating the folder on the test seeds gives the
+    # recorded per-trial outcomes, and the sealed log counts it as that cell's configuration meeting its range again
+    pub = tmp_path / "res" / "checkpoints" / "cpu" / "usb"
+    manifest = json.loads((pub / "manifest.json").read_text())
+    assert manifest["base"]["file"] == "base.safetensors" and [r["file"] for r in manifest["residuals"]] == [
+        "residual.safetensors"
+    ]
+    recorded = json.loads((pub / "test_eval_TER-DAgger.json").read_text())
+    assert recorded["success"] == summary["cells"]["usb"]["TER-DAgger"]["per_seed"]["0"]["success"]
+    run("eval", "--task", "usb", "--policy", str(pub), "--episodes", "2", "--seed0", str(test[0]), "--max-steps", "12",
+        "--sealed", "--sealed-log", str(tmp_path / "res" / "sealed_evals.jsonl"), "--out", str(tmp_path / "pub.json"))  # fmt: skip
+    again = json.loads((tmp_path / "pub.json").read_text())
+    assert (again["seeds"], again["success"], again["terminations"], again["steps"]) == (
+        recorded["seeds"], recorded["success"], recorded["terminations"], recorded["steps"],
+    )  # fmt: skip
+    run(*_args(tmp_path, "fresh"), "--report-only")
+    counts = json.loads((res / "summary.json").read_text())["protocol"]["test_evaluations"]["usb"]
+    assert counts["TER-DAgger"] == 2 and counts["Base"] == 1

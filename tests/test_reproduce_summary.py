@@ -40,7 +40,7 @@ def _fake_output(stage, rng, trials):
 @pytest.fixture
 def summary(tmp_path):
     cfg = ReproduceConfig(tasks=("usb",), ablation_tasks=(), trials=20, budget_rounds=2, videos=False,
-                          results=str(tmp_path))  # fmt: skip
+                          results=str(tmp_path), tune=False)  # (tests/test_tuning.py: the tuned graph's summary)  # fmt: skip
     graph = rp.build_graph(cfg)
     rng = np.random.default_rng(3)
     stages: dict = {}

@@ -162,6 +162,13 @@ class ReproduceConfig:
     ter_head: ResidualHead = "gated_offset"
     """Table 1's TER-DAgger residual head (not the paper's: a listed deviation; the paper's head keeps its
     row and is the Table 5 / 6 reference)"""
+    tune: bool = True
+    """equal tuning on dev seeds (experiments.tuning): every Table 1 method tries the same 4 configurations (its
+    default first) on the tuning task, training seed 0, and keeps the best for every task and seed"""
+    tune_task: str | None = None
+    """the task whose dev seeds choose the configurations (None: the first of --tasks)"""
+    tune_trials: int = 50
+    """dev-seed trials per candidate configuration"""
     ablation_tasks: tuple[str, ...] = ("two_pin",)
     """tasks with Tables 5 and 6"""
     n_points: tuple[int, ...] = (10, 20, 30, 40)
@@ -205,8 +212,10 @@ class ReproduceConfig:
             raise ValueError(f"epochs must be ints >= 1, got {self.epochs}")
         check_at_least(
             self, 1, "demos", "corrections", "trials", "training_seeds", "budget_rounds", "detect_episodes", "jobs",
-            "workers", "threads", "batch",
+            "workers", "threads", "batch", "tune_trials",
         )  # fmt: skip
+        if self.tune_task is not None and self.tune_task not in self.tasks:
+            raise ValueError(f"tune_task {self.tune_task!r} is not one of the tasks {self.tasks}")
         if self.test_range < 0:
             raise ValueError(f"test_range must be >= 0, got {self.test_range}")
         if self.ter_head not in get_args(ResidualHead):

@@ -436,15 +436,26 @@ def _command_lead(part: dict) -> np.ndarray:
     return part["action"][:, :3] - np.concatenate([x[1:], x[-1:]])
 
 
-def build_takeover_store(corrections: str | Path, out: str | Path) -> EpisodeStore:
-    """HG-DAgger's aggregated data: the human takeover of every correction (observation, hand waypoint)."""
+TAKEOVER_FROM = ("start", "insert")  # build_takeover_store's takeover_from
+
+
+def build_takeover_store(corrections: str | Path, out: str | Path, takeover_from: str = "start") -> EpisodeStore:
+    """HG-DAgger's aggregated data: the human takeover of every correction (observation, hand waypoint).
+    ``takeover_from``: "start", all of it (the retreat from the failure included); "insert", from the human
+    demonstration's first insertion step, where TER-DAgger's X_h starts (``_split``)."""
+    if takeover_from not in TAKEOVER_FROM:
+        raise ValueError(f"takeover_from must be one of {TAKEOVER_FROM}, got {takeover_from!r}")
     src = EpisodeStore.open(corrections)
     meta = {"task": src.meta["task"], "fps": 50, "kind": "takeover", "corrections": str(corrections)}
+    if takeover_from != "start":
+        meta["takeover_from"] = takeover_from
     out_store = _derived_store(out, src, meta)
     keep = (*LOWDIM_OBS_KEYS, ROW, "action", "intervention", "phase", "source")
     for i in range(len(out_store), len(src)):
         ep = _source_episode(src, i)
         n_b = src.episode_meta(i)["n_rollout"]
+        if takeover_from == "insert":
+            n_b = len(ep["action"]) - len(_split(ep, src.episode_meta(i), "insert")[1]["action"])
         rows = {k: ep[k][n_b:] for k in keep}
         rows["phase"] = np.where(rows["phase"] < 0, PHASE_REPOSITION, rows["phase"]).astype(np.int8)
         _add_derived(out_store, src, rows, {"correction": i})
@@ -508,9 +519,11 @@ def train_or_resume(
     threads: int = 0,
     progress: bool = True,
     seed: int = 0,
+    lr: float | None = None,
+    checkpoint_every: int | None = None,
 ) -> Path:
     """Train into ``out``; continue an interrupted run (with the architecture saved in its checkpoint);
-    skip a finished one. Returns ``out/last.pt``."""
+    skip a finished one. Returns ``out/last.pt``. ``lr``, ``checkpoint_every``: None, the profile's."""
     from terdagger.policies import read_checkpoint
     from terdagger.policies.checkpoint import checkpoint_config
     from terdagger.policies.config import PolicyConfig
@@ -537,6 +550,8 @@ def train_or_resume(
         progress=progress,
         seed=seed,
         policy=policy,
+        lr=lr,
+        checkpoint_every=checkpoint_every,
     )
     if ckpt is None:
         return train(cfg)

@@ -40,6 +40,36 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
     return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header), *["| " + " | ".join(r) + " |" for r in rows]]
 
 
+def _tuning_section(summary: dict) -> list[str]:
+    """The configurations each method tried on dev seeds, with their rates, and the one it kept."""
+    from terdagger.experiments.tuning import describe
+
+    tune = summary["protocol"].get("tuning")
+    if not tune:
+        return ["Tuning: none; every method ran its defaults.", ""]
+    d = tune["dev_seeds"]
+    L = [
+        "## Tuning (dev seeds)",
+        "",
+        f"Each method tried {tune['configurations_per_method']} configurations (its default first) on {tune['task']}, "
+        f"training seed 0, dev seeds {d[0]}-{d[1]}, and kept the best (the earlier of equals) for every task and "
+        "training seed (`experiments.tuning`). Rows that follow another's choice: "
+        + "; ".join(f"{a}: {b}" for a, b in tune["follow"].items())
+        + ". Nobody ensembles.",
+        "",
+    ]
+    rows = []
+    for row, out in summary.get("tuning", {}).items():
+        if out is None:
+            rows.append([row, "–", "–"])
+            continue
+        tried = "; ".join(f"{describe(c)}: {_pct(c['dev_rate'])}" for c in out["tried"]
+                          if all(c.get(k) == v for k, v in out["among"].items()))  # fmt: skip
+        rows.append([row, tried, describe(out["choice"])])
+    L += _table(["row", "tried (dev success)", "kept"], rows)
+    return [*L, ""]
+
+
 def report_markdown(summary: dict, res_dir: Path) -> str:
     tasks = summary["tasks"]
     proto = summary["protocol"]
@@ -81,9 +111,9 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
             else "the paper's residual head."
         ),
         "",
-        "## Table 1",
-        "",
     ]
+    L += _tuning_section(summary)
+    L += ["## Table 1", ""]
     L += _table(
         ["method", *tasks],
         [[m, *[_cell(summary, t, m) + _paper(summary, "table1", t, m) for t in tasks]] for m in METHODS],

@@ -35,6 +35,7 @@ from terdagger.experiments.config import (
 from terdagger.experiments.dagger import DAGGER_SEED0, residual_tag
 from terdagger.experiments.ledger import Ledger, check_simulator, read_ledger
 from terdagger.experiments.stages import Graph, Stage, StageContext, Status, migrate
+from terdagger.experiments.tuning import copy_chosen, select_candidate
 from terdagger.seeds import (
     DEMO_SEED0,
     DEV_SEED0,
@@ -90,6 +91,7 @@ PAPER = {
 }
 FULL = REGIONS  # the paper's four regions: the full TER-DAgger residual
 BUDGET_METHODS = ("TER-DAgger", HG_AGGREGATED, "Finetune", "Retrain")  # the budget table's rows
+_TUNED_BY = {HG_AGGREGATED: "HG-DAgger"}  # rows that take another row's tuning choice (experiments.tuning)
 _CORRECTIONS_OF = {  # whose collection a Table 1 method learns from
     "TER-DAgger": "TER-DAgger",
     TER_PAPER_HEAD: "TER-DAgger",
@@ -126,20 +128,31 @@ def _epoch_seconds(checkpoint: str | Path) -> float | None:
 
 
 def _train(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path]) -> dict:
+    """A training; with a ``choice`` input (``experiments.tuning``) the epochs, learning rate and residual head
+    the method's dev-seed tuning chose."""
     from terdagger.experiments.dagger import train_or_resume
+    from terdagger.training.profiles import train_defaults
 
     init = inputs["init"][0]["path"] if "init" in inputs else None
+    epochs, lr_scale, overrides = p["epochs"], p.get("lr_scale", 1.0), dict(p["overrides"] or {})
+    if "choice" in inputs:
+        choice = inputs["choice"][0]["choice"]
+        epochs, lr_scale = choice["epochs"], choice.get("lr_scale", 1.0)
+        if "head" in choice:
+            overrides["head"] = choice["head"]
     ckpt = train_or_resume(
         p["profile"],
         p["kind"],
         [d["path"] for d in inputs["data"]],
         outputs[0].parent,
         init=init,
-        epochs=p["epochs"],
-        overrides=p["overrides"] or None,
+        epochs=epochs,
+        overrides=overrides or None,
         threads=ctx.threads,
         progress=False,
         seed=p["seed"],
+        lr=None if lr_scale == 1.0 else lr_scale * train_defaults(p["profile"], p["kind"]).lr,
+        checkpoint_every=p.get("checkpoint_every"),
     )
     return {"path": str(ckpt), "epoch_seconds": _epoch_seconds(ckpt)}
 
@@ -240,7 +253,8 @@ def _xcorrect(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path]) -> 
 def _takeovers(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path]) -> dict:
     from terdagger.experiments.dagger import build_takeover_store
 
-    return {"path": str(build_takeover_store(inputs["corrections"][0]["path"], outputs[0]).path)}
+    start = inputs["choice"][0]["choice"]["takeover_from"] if "choice" in inputs else p.get("takeover_from", "start")
+    return {"path": str(build_takeover_store(inputs["corrections"][0]["path"], outputs[0], start).path)}
 
 
 def _evaluate(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path]) -> dict:
@@ -248,9 +262,15 @@ def _evaluate(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path]) -> 
     the ledger: the report counts them per cell), or on dev seeds (``eval_on="dev"``, nothing sealed)."""
     from terdagger.experiments.evaluate import evaluate_policy
     from terdagger.experiments.sealed import configuration_id, log_sealed
+    from terdagger.experiments.tuning import epoch_checkpoint
 
     policy = inputs["policy"][0]["path"]
     residual = [r["path"] for r in inputs.get("residual", [])]
+    if p.get("checkpoint_epoch"):  # a tuning candidate: the run's checkpoint after that many epochs
+        if p["tuned_role"] == "residual":
+            residual = [str(epoch_checkpoint(residual[0], p["checkpoint_epoch"]))]
+        else:
+            policy = str(epoch_checkpoint(policy, p["checkpoint_epoch"]))
     seed0 = sealed_seeds(p["trials"], p["test_range"])[0] if p["sealed"] else DEV_SEED0
     ev = evaluate_policy(
         p["task"],
@@ -282,6 +302,28 @@ def _evaluate(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path]) -> 
         Ledger(ctx.ledger).record_test_evaluation({**entry, "stage": p["stage"]})
         out["configuration"] = conf
     return json.loads(json.dumps(out, default=float))
+
+
+def _publish(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path]) -> dict:
+    """Training seed 0's base and TER-DAgger residual of a task as a published folder (weights only,
+    ``policies.published``) under ``RESULTS/checkpoints/PROFILE/TASK``, with the test evaluations of Base and
+    TER-DAgger beside it (``test_eval_<method>.json``, the format of ``terdagger eval --out``): the files carry
+    the same fingerprints as the checkpoints, so they are the same configurations, and an evaluation of the folder
+    on those seeds gives the same per-trial outcomes (``terdagger compare`` shows it)."""
+    from terdagger.data._fs import write_json_atomic
+    from terdagger.experiments.ledger import fingerprint
+    from terdagger.policies.published import publish
+
+    out = ctx.results.parent / "checkpoints" / ctx.results.name / p["task"]
+    base, residual = inputs["policy"][0]["path"], inputs["residual"][0]["path"]
+    folder = publish(out, base, (residual,), dtype=p["dtype"], overwrite=True)
+    published = (folder.base, *folder.residuals)
+    for src, dst in zip((base, residual), published, strict=True):
+        if p["dtype"] == "float32" and fingerprint(src) != fingerprint(dst):
+            raise RuntimeError(f"{dst}: its weights differ from {src}'s")
+    for role, method in (("base_eval", "Base"), ("ter_eval", "TER-DAgger")):
+        write_json_atomic(out / f"test_eval_{method}.json", inputs[role][0], indent=1)
+    return {"path": str(out), "files": {Path(f).name: fingerprint(f) for f in published}}
 
 
 def _videos(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path]) -> dict:
@@ -323,18 +365,26 @@ class _Builder:
         self.stages.append(Stage(**kw))
         return kw["name"]
 
-    def train(self, task, k, name, kind, data, *, init=None, method=None, part="main", overrides=None, folder=None):
-        """A training stage; ``init``: fine-tune that checkpoint (the finetune epochs)."""
+    def train(
+        self, task, k, name, kind, data, *, init=None, method=None, part="main", overrides=None, folder=None,
+        choice=None, tuning=None,
+    ):  # fmt: skip
+        """A training stage; ``init``: fine-tune that checkpoint (the finetune epochs); ``choice``: the select
+        stage of the method's tuning (its epochs, learning rate, head); ``tuning``: a candidate run's
+        ``lr_scale`` and ``checkpoint_every``."""
         cfg = self.cfg
         folder = folder or name.replace("/train/", "/runs/").replace("@", "_at")  # (its own folder: scratch)
+        folder = folder.replace("[", "_").replace("]", "").replace(",", "_")
         params = {
             "profile": cfg.profile,
             "kind": kind,
             "epochs": cfg.epochs.get("finetune" if init else kind),
             "overrides": {} if init else {**cfg.overrides.get(kind, {}), **(overrides or {})},
             "seed": k,
+            **(tuning or {}),
         }
         inputs = tuple(("data", d) for d in data) + ((("init", init),) if init else ())
+        inputs += (("choice", choice),) if choice else ()
         cost = {"residual": 10.0}.get(kind, 5.0 if init else 20.0)
         return self.add(
             name=name,
@@ -379,33 +429,40 @@ class _Builder:
             cost=8.0,
         )
 
-    def store(self, task, k, name, fn, corrections, params, *, method=None, part="main"):
+    def store(self, task, k, name, fn, corrections, params, *, method=None, part="main", choice=None):
+        out = name.replace("/data", "").replace("[", "_").replace("]", "") + ".zarr"
         return self.add(
             name=name,
             fn=fn,
             params=params,
-            inputs=(("corrections", corrections),),
-            outputs=(name.replace("/data", "").replace("[", "_").replace("]", "") + ".zarr",),
+            inputs=(("corrections", corrections),) + ((("choice", choice),) if choice else ()),
+            outputs=(out,),
             task=task,
             method=method,
             part=part,
             seed=k,
         )
 
-    def evaluate(self, task, k, method, policy, residual=None, *, budget=None, part="main", video=False):
+    def evaluate(
+        self, task, k, method, policy, residual=None, *, budget=None, part="main", video=False, name=None,
+        candidate=None,
+    ):  # fmt: skip
+        """A cell's evaluation (on the sealed test range, or dev seeds with ``eval_on="dev"``); ``candidate``
+        (``{"checkpoint_epoch", "tuned_role"}``): a tuning candidate's, on ``tune_trials`` dev seeds."""
         cfg = self.cfg
         label = method if budget is None else f"{method}@{budget}"
-        name = f"{task}/s{k}/test/{label}"
+        name = name or f"{task}/s{k}/test/{label}"
         params = {
             "task": task,
-            "trials": cfg.trials,
-            "sealed": cfg.eval_on == "test",
+            "trials": cfg.tune_trials if candidate else cfg.trials,
+            "sealed": cfg.eval_on == "test" and not candidate,
             "test_range": cfg.test_range,
             "max_steps": cfg.max_steps,
             "batch": cfg.batch,
             "stage": name,
             "method": method,
             "budget": budget if budget is not None else (cfg.corrections if method in BUDGET_METHODS else None),
+            **(candidate or {}),
         }
         inputs = (("policy", policy),) + ((("residual", residual),) if residual else ())
         self.add(name=name, fn=_evaluate, params=params, inputs=inputs, task=task, method=method, part=part, seed=k,
@@ -422,12 +479,78 @@ class _Builder:
                 seed=k,
             )
 
+    def tune_method(self, task, method, kind, data_of, *, init=None, policy=None, among=None):
+        """``method``'s dev-seed tuning on ``task``, training seed 0 (``experiments.tuning``): a run per variant,
+        its checkpoints at each candidate length evaluated on dev seeds, the select stage that keeps the best and
+        the stage that copies its checkpoint; ``among`` ({row: {key: value}}): more rows choosing among the same
+        evaluations, restricted to the candidates with those values. ``data_of(variant)``: the run's data stages;
+        ``policy``: the base a residual is evaluated on. Returns {row: (select stage, chosen-checkpoint stage)}."""
+        from terdagger.experiments import tuning
+        from terdagger.training.profiles import train_defaults
+
+        cfg, P = self.cfg, f"{task}/s0/tune/{method}"
+        d = train_defaults(cfg.profile, kind)
+        epochs = cfg.epochs.get("finetune" if init else kind) or (d.finetune_epochs if init else d.epochs)
+        cands = tuning.candidates(method, cfg.ter_head, epochs, d.checkpoint_every)
+        every = tuning.checkpoint_every(epochs, d.checkpoint_every)
+        runs = {}
+        for i, variant in enumerate(tuning.variants(method, cfg.ter_head)):
+            tag = tuning.label(variant)
+            runs[i] = self.train(
+                task, 0, f"{P}/train[{tag}]", kind, data_of(variant), init=init, method=method, part="tune",
+                overrides={"head": variant["head"]} if "head" in variant else None,
+                tuning={"lr_scale": variant.get("lr_scale", 1.0), "checkpoint_every": every},
+            )  # fmt: skip
+        role = "residual" if kind == "residual" else "policy"
+        evals = []
+        for c in cands:
+            name = f"{P}/{tuning.label(c)}"
+            run = runs[c["variant"]]
+            pol, res = (policy, run) if role == "residual" else (run, None)
+            self.evaluate(task, 0, method, pol, res, part="tune", name=name,
+                          candidate={"checkpoint_epoch": c["epochs"], "tuned_role": role})  # fmt: skip
+            evals.append(name)
+        picked = {}
+        for row, restrict in {method: {}, **(among or {})}.items():
+            select = self.add(
+                name=f"{task}/s0/tune/{row}/select",
+                fn=select_candidate,
+                params={"candidates": cands, "among": restrict},
+                inputs=tuple(("candidate", e) for e in evals),
+                task=task,
+                method=row,
+                part="tune",
+                seed=0,
+            )
+            policy_stage = self.add(
+                name=f"{task}/s0/tune/{row}/chosen",
+                fn=copy_chosen,
+                inputs=(("choice", select), *(("run", runs[i]) for i in sorted(runs))),
+                outputs=(f"{task}/s0/tune/{row}/chosen.pt",),
+                task=task,
+                method=row,
+                part="tune",
+                seed=0,
+            )
+            picked[row] = (select, policy_stage)
+        return picked
+
 
 def build_graph(cfg: ReproduceConfig) -> Graph:
-    """Every stage of ``cfg``'s reproduction, inputs declared before their readers (module docstring)."""
+    """Every stage of ``cfg``'s reproduction, inputs declared before their readers (module docstring). With
+    ``cfg.tune``, the tuning task comes first: on its training seed 0 each tuned method's cell is the policy its
+    dev-seed tuning chose (``experiments.tuning``), and everywhere else its trainings take that choice."""
     b = _Builder(cfg)
     c = cfg.corrections
-    for task in cfg.tasks:
+    tune_task = (cfg.tune_task or cfg.tasks[0]) if cfg.tune else None
+    chosen: dict[str, str] = {}  # row -> its select stage (the tuning task's choice; every task reads it)
+    picked: dict[str, str] = {}  # row -> the stage holding its chosen checkpoint (the tuning task, seed 0)
+
+    def tuned(selects: dict[str, tuple[str, str]]) -> None:
+        for row, (select, policy) in selects.items():
+            chosen[row], picked[row] = select, policy
+
+    for task in sorted(cfg.tasks, key=lambda t: t != tune_task):
         demos = b.add(
             name=f"{task}/demos",
             fn=_demos,
@@ -440,7 +563,18 @@ def build_graph(cfg: ReproduceConfig) -> Graph:
         for k in range(cfg.training_seeds):
             P = f"{task}/s{k}"
             video = k == 0
-            base = b.train(task, k, f"{P}/train/base", "base", [demos], method="Base")
+            tuning_here = task == tune_task and k == 0
+
+            def train(row, name, kind, data, *, like=None, **kw):
+                """``row``'s training, with the choice of its tuning (or of row ``like``'s), if tuned."""
+                choice = chosen.get(like or _TUNED_BY.get(row, row))
+                return b.train(task, k, name, kind, data, method=row, choice=choice, **kw)
+
+            if tuning_here:
+                tuned(b.tune_method(task, "Base", "base", lambda v: [demos]))
+                base = picked["Base"]
+            else:
+                base = train("Base", f"{P}/train/base", "base", [demos])
             detect = b.add(
                 name=f"{P}/detect",
                 fn=_detect,
@@ -459,39 +593,85 @@ def build_graph(cfg: ReproduceConfig) -> Graph:
             corr = b.corrections(task, k, f"{P}/ter/corrections", base, "force", detect=detect, part="main")
             b.evaluate(task, k, "Base", base, video=video)
 
-            def residual(regions, n, head_name, *, method, part, data=None, rnd=1, more=()):
-                tag = residual_tag(regions, n)
+            def residual_data(regions, n, *, method, part, rnd=1):
                 prefix = f"{P}/ter" if rnd == 1 else f"{P}/ter/round{rnd}"
-                data = data or b.store(
-                    task, k, f"{prefix}/data/{tag}", _residual_data, corr, {"n_points": n, "regions": list(regions)},
-                    method=method, part=part,
-                )  # fmt: skip
-                suffix = "" if head_name == "paper" else f"-head={head_name}"
-                return data, b.train(
-                    task, k, f"{prefix}/train/{tag}{suffix}", "residual", [*more, data],
-                    method=method, part=part, overrides={"head": head_name},
+                return b.store(
+                    task, k, f"{prefix}/data/{residual_tag(regions, n)}", _residual_data, corr,
+                    {"n_points": n, "regions": list(regions)}, method=method, part=part,
                 )  # fmt: skip
 
-            ter_data, ter = residual(FULL, 20, cfg.ter_head, method="TER-DAgger", part="main")
+            def residual(regions, n, head_name, *, method, part, data=None, rnd=1, more=(), like=None):
+                tag = residual_tag(regions, n)
+                prefix = f"{P}/ter" if rnd == 1 else f"{P}/ter/round{rnd}"
+                data = data or residual_data(regions, n, method=method, part=part, rnd=rnd)
+                row = like or method
+                if row in chosen:
+                    suffix = "-tuned" if row == "TER-DAgger" else "-paper-tuned"
+                else:
+                    suffix = "" if head_name == "paper" else f"-head={head_name}"
+                return data, train(
+                    method, f"{prefix}/train/{tag}{suffix}", "residual", [*more, data], part=part,
+                    overrides={"head": head_name}, like=like,
+                )  # fmt: skip
+
+            ter_data = residual_data(FULL, 20, method="TER-DAgger", part="main")
+            if tuning_here:
+                tuned(b.tune_method(task, "TER-DAgger", "residual", lambda v: [ter_data], policy=base,
+                                            among={TER_PAPER_HEAD: {"head": "paper"}}))  # fmt: skip
+                ter = picked["TER-DAgger"]
+            else:
+                _, ter = residual(FULL, 20, cfg.ter_head, data=ter_data, method="TER-DAgger", part="main")
             b.evaluate(task, k, "TER-DAgger", base, ter, video=video)
-            paper_ref = ter  # Tables 5 and 6's full residual: the paper's head
+            if k == 0 and cfg.eval_on == "test":  # the published checkpoints (docs/reproduce.md)
+                b.add(
+                    name=f"{task}/publish",
+                    fn=_publish,
+                    params={"task": task, "dtype": "float32"},
+                    inputs=(
+                        ("policy", base),
+                        ("residual", ter),
+                        ("base_eval", f"{P}/test/Base"),
+                        ("ter_eval", f"{P}/test/TER-DAgger"),
+                    ),  # fmt: skip
+                    task=task,
+                    method="TER-DAgger",
+                    seed=k,
+                )
             if cfg.ter_head != "paper":
-                _, paper_ref = residual(FULL, 20, "paper", data=ter_data, method=TER_PAPER_HEAD, part="main")
-                b.evaluate(task, k, TER_PAPER_HEAD, base, paper_ref)
+                if tuning_here:
+                    paper_head = picked[TER_PAPER_HEAD]
+                else:
+                    _, paper_head = residual(FULL, 20, "paper", data=ter_data, method=TER_PAPER_HEAD, part="main")
+                b.evaluate(task, k, TER_PAPER_HEAD, base, paper_head)
             for kind, method in (("act", "ACT"), ("filic", "FILIC")):
-                b.evaluate(task, k, method, b.train(task, k, f"{P}/train/{kind}", kind, [demos], method=method),
-                           video=video)  # fmt: skip
+                if tuning_here:
+                    tuned(b.tune_method(task, method, kind, lambda v: [demos]))
+                    policy = picked[method]
+                else:
+                    policy = train(method, f"{P}/train/{kind}", kind, [demos])
+                b.evaluate(task, k, method, policy, video=video)
             xc = b.store(task, k, f"{P}/xcorrect/data", _xcorrect, corr, {"n_points": 20})
-            finetune = b.train(task, k, f"{P}/train/finetune", "base", [xc], init=base, method="Finetune")
-            b.evaluate(task, k, "Finetune", finetune, video=video)
-            retrain = b.train(task, k, f"{P}/train/retrain", "base", [demos, xc], method="Retrain")
-            b.evaluate(task, k, "Retrain", retrain, video=video)
             hg_corr = b.corrections(task, k, f"{P}/hg/corrections", base, "oracle", part="main")
-            takeover = b.store(task, k, f"{P}/hg/data", _takeovers, hg_corr, {})
-            hg = b.train(task, k, f"{P}/train/hg", "base", [takeover], init=base, method="HG-DAgger")
+            if tuning_here:
+                tuned(b.tune_method(task, "Finetune", "base", lambda v: [xc], init=base))
+                tuned(b.tune_method(task, "Retrain", "base", lambda v: [demos, xc]))
+
+                def takeovers_of(variant):
+                    start = variant["takeover_from"]
+                    return [b.store(task, 0, f"{P}/tune/HG-DAgger/data[takeover_from={start}]", _takeovers, hg_corr,
+                                    {"takeover_from": start}, method="HG-DAgger", part="tune")]  # fmt: skip
+
+                tuned(b.tune_method(task, "HG-DAgger", "base", takeovers_of, init=base))
+                finetune, retrain, hg = picked["Finetune"], picked["Retrain"], picked["HG-DAgger"]
+            takeover = b.store(task, k, f"{P}/hg/data", _takeovers, hg_corr, {}, choice=chosen.get("HG-DAgger"))
+            if not tuning_here:
+                finetune = train("Finetune", f"{P}/train/finetune", "base", [xc], init=base)
+                retrain = train("Retrain", f"{P}/train/retrain", "base", [demos, xc])
+                hg = train("HG-DAgger", f"{P}/train/hg", "base", [takeover], init=base)
+            b.evaluate(task, k, "Finetune", finetune, video=video)
+            b.evaluate(task, k, "Retrain", retrain, video=video)
             b.evaluate(task, k, "HG-DAgger", hg, video=video)
-            hg_agg = b.train(task, k, f"{P}/train/hg_aggregated", "base", [demos, takeover], init=base,
-                             method=HG_AGGREGATED)  # fmt: skip
+            hg_agg = train(HG_AGGREGATED, f"{P}/train/hg_aggregated", "base", [demos, takeover], init=base)
             b.evaluate(task, k, HG_AGGREGATED, hg_agg)
             if k != 0:
                 continue
@@ -512,25 +692,25 @@ def build_graph(cfg: ReproduceConfig) -> Graph:
                 b.evaluate(task, k, "TER-DAgger", base, prev_ter, budget=B, part="budget")
                 xcs.append(b.store(task, k, f"{P}/xcorrect/round{r}/data", _xcorrect, corr_r, {"n_points": 20},
                                    method="Finetune", part="budget"))  # fmt: skip
-                ft = b.train(task, k, f"{P}/train/finetune@{B}", "base", xcs, init=base, method="Finetune",
-                             part="budget")  # fmt: skip
+                ft = train("Finetune", f"{P}/train/finetune@{B}", "base", xcs, init=base, part="budget")
                 b.evaluate(task, k, "Finetune", ft, budget=B, part="budget")
-                rt = b.train(task, k, f"{P}/train/retrain@{B}", "base", [demos, *xcs], method="Retrain", part="budget")
+                rt = train("Retrain", f"{P}/train/retrain@{B}", "base", [demos, *xcs], part="budget")
                 b.evaluate(task, k, "Retrain", rt, budget=B, part="budget")
                 hg_r = b.corrections(task, k, f"{P}/hg/round{r}/corrections", prev_hg, "oracle", rnd=r,
                                      method=HG_AGGREGATED, part="budget")  # fmt: skip
                 takeovers.append(b.store(task, k, f"{P}/hg/round{r}/data", _takeovers, hg_r, {}, method=HG_AGGREGATED,
-                                         part="budget"))  # fmt: skip
-                prev_hg = b.train(task, k, f"{P}/train/hg_aggregated@{B}", "base", [demos, *takeovers], init=base,
-                                  method=HG_AGGREGATED, part="budget")  # fmt: skip
+                                         part="budget", choice=chosen.get("HG-DAgger")))  # fmt: skip
+                prev_hg = train(HG_AGGREGATED, f"{P}/train/hg_aggregated@{B}", "base", [demos, *takeovers], init=base,
+                                part="budget")  # fmt: skip
                 b.evaluate(task, k, HG_AGGREGATED, prev_hg, budget=B, part="budget")
-            # Tables 5 and 6 (training seed 0): the residual from every region subset, and from other n_points
+            # Tables 5 and 6 (training seed 0): the residual from every region subset, and from other n_points; they
+            # vary the recipe of their reference row (the paper's head, with its tuned epochs)
             if task in cfg.ablation_tasks:
                 variants = [(s, 20) for s in _region_subsets() if s != ("pre",) and len(s) < 4]
                 variants += [(FULL, n) for n in cfg.n_points if n != 20]
                 for regions, n in variants:
                     method = _variant(regions, n)
-                    _, res = residual(regions, n, "paper", method=method, part="ablation")
+                    _, res = residual(regions, n, "paper", method=method, part="ablation", like=TER_PAPER_HEAD)
                     b.evaluate(task, k, method, base, res, part="ablation")
     graph = Graph(b.stages)
     graph.ablation_reference = TER_PAPER_HEAD if cfg.ter_head != "paper" else "TER-DAgger"
@@ -635,7 +815,7 @@ def build_summary(cfg: ReproduceConfig, graph: Graph, ledger: dict, sealed_log: 
     status = Status(graph, ledger["stages"])
     counts = evaluation_counts(sealed_log) if sealed_log is not None else {}
     seeds = list(range(cfg.training_seeds))
-    evals = [s for s in graph if s.fn is _evaluate]
+    evals = [s for s in graph if s.fn is _evaluate and s.part != "tune"]
     rows = [*["Base", *METHODS], *SUPPLEMENTARY]
     if cfg.ter_head == "paper":
         rows.remove(TER_PAPER_HEAD)
@@ -669,8 +849,14 @@ def build_summary(cfg: ReproduceConfig, graph: Graph, ledger: dict, sealed_log: 
             "corrections_per_round": cfg.corrections,
             "budget_rounds": cfg.budget_rounds,
             "detector": cfg.detector,
+            "tuning": _tuning_protocol(cfg),
             "budget": {},
             "test_evaluations": {},
+        },
+        "tuning": {  # per tuned row: the configurations tried, their dev rates, the choice (None: unfinished)
+            st.method: {k: v for k, v in (status.output(st.name) or {"path": None}).items() if k != "path"} or None
+            for st in graph
+            if st.fn is select_candidate
         },
         "cells": {},
         "table1": {},
@@ -844,6 +1030,23 @@ def build_summary(cfg: ReproduceConfig, graph: Graph, ledger: dict, sealed_log: 
     wanted = [st.name for st in graph if cfg.methods is None or st.method in cfg.methods]
     s["complete"] = all(status.done(n) for n in wanted)
     return s
+
+
+def _tuning_protocol(cfg: ReproduceConfig) -> dict | None:
+    """Where and how the methods' configurations were chosen (``experiments.tuning``); None: not tuned."""
+    from terdagger.experiments import tuning
+
+    if not cfg.tune:
+        return None
+    return {
+        "task": cfg.tune_task or cfg.tasks[0],
+        "training_seed": 0,
+        "dev_seeds": [DEV_SEED0, DEV_SEED0 + cfg.tune_trials - 1],
+        "configurations_per_method": len(tuning.EPOCH_FRACTIONS) * 2,
+        "epoch_fractions": list(tuning.EPOCH_FRACTIONS),
+        "tuned": list(tuning.TUNED),
+        "follow": {**_TUNED_BY, TER_PAPER_HEAD: "TER-DAgger (the paper-head candidates)"},
+    }
 
 
 def _one_seed_rows(cfg: ReproduceConfig) -> tuple[str, ...]:

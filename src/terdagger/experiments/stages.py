@@ -31,7 +31,8 @@ from typing import Any
 
 from terdagger.experiments.ledger import Ledger, fingerprint, machine, machine_change, read_ledger
 
-PARTS = ("shared", "main", "budget", "ablation")  # Stage.part: per task / Table 1 / budget table / Tables 5, 6
+# Stage.part: per task / Table 1 / budget table / Tables 5, 6 / the dev-seed tuning (experiments.tuning)
+PARTS = ("shared", "main", "budget", "ablation", "tune")
 
 
 @dataclass(frozen=True, kw_only=True)
