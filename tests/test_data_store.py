@@ -773,3 +773,32 @@ def test_the_dagger_stores_index_the_corrections_frames(tmp_path: Path, codec: s
 
 def root_attrs(path: Path) -> dict:
     return json.loads((path / "zarr.json").read_text())["attributes"]["terdagger"]
+
+
+def test_a_takeover_from_insert_starts_at_the_human_demonstrations_first_insertion_step(tmp_path: Path) -> None:
+    """HG-DAgger's tuning variant: the takeover without its retreat and settle hold, from the first insertion step
+    after the demonstration's start, as TER-DAgger's X_h (``human_from="insert"``); bad values are refused."""
+    from terdagger.experiments.dagger import build_takeover_store
+    from terdagger.experts.scripted import PHASE_INSERT
+
+    corr = tmp_path / "corrections.zarr"
+    with EpisodeStore.create(corr, meta={"task": "usb", "fps": 50}, image_hw=HW,
+                             extra_keys={"base_action": pose_key()}) as s:  # fmt: skip
+        for i in range(2):
+            s.add_episode(*_correction(i))
+    whole = build_takeover_store(corr, tmp_path / "whole.zarr")
+    trimmed = build_takeover_store(corr, tmp_path / "trimmed.zarr", takeover_from="insert")
+    assert trimmed.meta["takeover_from"] == "insert" and "takeover_from" not in whole.meta
+    with EpisodeStore.open(corr) as src:
+        for i in range(2):
+            ep = src.get_episode(i)
+            first = int(np.flatnonzero(ep["phase"] == PHASE_INSERT)[0])  # 20 + 10 + 5 in _correction
+            assert first == 35
+            got, all_of_it = trimmed.get_episode(i), whole.get_episode(i)
+            assert len(all_of_it["action"]) == len(ep["action"]) - 20 and len(got["action"]) == len(ep["action"]) - first
+            np.testing.assert_array_equal(got["action"], ep["action"][first:])
+            np.testing.assert_array_equal(got["front"], ep["front"][first:])
+            assert (got["phase"] == PHASE_INSERT).all()
+    with pytest.raises(ValueError, match="takeover_from must be one of"):
+        build_takeover_store(corr, tmp_path / "bad.zarr", takeover_from="approach")
+    assert not (tmp_path / "bad.zarr").exists()
