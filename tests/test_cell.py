@@ -1,9 +1,11 @@
 """The cell environment and its config: the checks a config file gets, a camera that stalls mid-episode (the
-robot stops), and a teach-mode demonstration on franky-sim (a scripted person pushes the compliant arm, the arm
-retraces and replays it under impedance control)."""
+robot stops), a teach-mode demonstration on franky-sim (a scripted person pushes the compliant arm, the arm
+retraces and replays it under impedance control), and an episode that ends in a robot fault followed by one that
+runs (the person confirms the recovery)."""
 
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -40,6 +42,8 @@ def test_config_errors_are_one_line_naming_the_file(tmp_path, edit, says):
 
 class _HeldRobot:
     """A robot that stays where it is (the env's bookkeeping only; the physics is franky-sim's, tested below)."""
+
+    fault = None
 
     def __init__(self, pose):
         self.pose, self.stops, self.targets = np.asarray(pose, float), 0, []
@@ -108,3 +112,89 @@ def test_teach_mode_demonstration_then_replay_on_franky_sim(tmp_path):
     assert rows["phase"][0] == PHASE_APPROACH and rows["phase"][-1] == PHASE_INSERT
     assert not rows["intervention"].any() and len(rows["action"]) == len(z) == meta["taught_steps"]
     assert rows["front"].shape[1:] == (24, 32, 3)
+
+
+class _ScriptedRunner:
+    """A policy runner (``run_policy``'s interface) that plays ``plan(episode, t, obs) -> action``."""
+
+    residual = None
+
+    def __init__(self, plan):
+        self.plan, self.episode, self.t = plan, -1, 0
+
+    def reset(self):
+        self.episode, self.t = self.episode + 1, 0
+
+    def step(self, obs):
+        a = np.asarray(self.plan(self.episode, self.t, obs), dtype=np.float64)
+        self.t += 1
+        return SimpleNamespace(action=a, base_action=a, residual=np.zeros(6), pred_wrench=None)
+
+
+def test_a_fault_episode_then_the_next_episode_runs_after_the_person_confirms(tmp_path):
+    """Episode 0 commands a target 15 cm above the workspace box: franky-sim's FrankaRobot refuses it, holds, ramps
+    down and latches the fault, and the episode ends as ``"fault"``. The next reset tells the person (prompt
+    ``fault``, naming it), waits for READY, clears the fault (libfranka's recovery) and the next episode runs."""
+    import test_robot_cli as helpers
+
+    from terdagger.cell.commands import session
+    from terdagger.runtime import run_policy
+
+    cfg = load_cell_config(helpers.cell_config(tmp_path, max_steps="max_steps = 4"))
+    far = cfg.start_pose()
+    far[2] = cfg.workspace.hi_m[2] + 0.15
+
+    def plan(episode, t, obs):
+        return far if episode == 0 else cfg.start_pose()
+
+    with session(cfg, (24, 32)) as s:
+        runner = _ScriptedRunner(plan)
+        first = run_policy(s.env, runner, 0)
+        assert first.termination == "fault" and first.steps == 1
+        assert "refused target" in s.robot.fault and "outside the workspace box" in s.robot.fault
+        second = run_policy(s.env, runner, 1)
+        kinds = [k for k, _ in s.person.prompts]
+        fault_prompts = [text for k, text in s.person.prompts if k == "fault"]
+        assert s.robot.fault is None and s.robot.n_refused_targets == 1
+    assert second.termination == "timeout" and second.steps == 4
+    assert kinds == ["reset", "fault", "reset"]
+    assert len(fault_prompts) == 1 and "refused target" in fault_prompts[0] and "\n" not in fault_prompts[0]
+    assert s.env.recovered_faults and "refused target" in s.env.recovered_faults[0]
+    np.testing.assert_allclose(second.arrays["ee_pose"][-1, :3], cfg.start_pose()[:3], atol=3e-3)
+
+
+def test_the_person_declining_the_recovery_is_one_line():
+    """A robot stopped on a fault; the person answers the ``fault`` prompt with FAILURE: one CellError line."""
+    cfg = load_cell_config(CONFIG)
+    robot = _HeldRobot(cfg.start_pose())
+    robot.fault = "force reaction: |f| >= 50.0 N on O_F_ext_hat_K, stopped (TorqueStop)"
+    robot.clear_fault = lambda: pytest.fail("cleared without the person's confirmation")
+    person = ScriptedPerson({"fault": [[(2, "failure")]], "reset": [[(0, "ready")]]})
+    env = CellEnv(cfg, robot, CameraRig([FakeCamera("front", (24, 32), fps=100.0)], max_age_s=0.5), person, (24, 32))
+    try:
+        with pytest.raises(CellError, match=r"the robot stopped \(force reaction.*did not confirm the recovery"):
+            env.reset(seed=0)
+        assert [k for k, _ in person.prompts] == ["fault"]
+    finally:
+        env.close()
+
+
+def test_a_lost_connection_reading_the_state_is_one_line():
+    from terdagger.robots.franka import RobotConnectionError
+
+    cfg = load_cell_config(CONFIG)
+    robot = _HeldRobot(cfg.start_pose())
+    person = ScriptedPerson({"reset": [[(0, "ready")]]})
+    env = CellEnv(cfg, robot, CameraRig([FakeCamera("front", (24, 32), fps=100.0)], max_age_s=0.5), person, (24, 32))
+    try:
+        env.reset(seed=0)
+        env.step(cfg.start_pose())
+
+        def lost():
+            raise RobotConnectionError("connection to the robot at 127.0.0.1 lost: no new robot state for 0.50 s")
+
+        robot.read_state = lost
+        with pytest.raises(CellError, match="lost.*reading the robot state.*run the command again to resume"):
+            env.step(cfg.start_pose())
+    finally:
+        env.close()

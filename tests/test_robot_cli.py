@@ -213,3 +213,31 @@ def test_nan_policy_output_stops_the_arm_and_is_one_line(tmp_path, capsys):
                          "--episodes", "3", "--estop-in-hand")
     line = one_line_error(rc, err, "policy output is not finite")
     assert "episode 0" in line and "robot stopped" in line  # the first episode halts the cell
+
+
+def test_a_connection_lost_mid_session_is_one_line_and_keeps_the_store(tmp_path, capsys, monkeypatch):
+    """`robot dagger` for 2 corrections; franky-sim shuts down when the person is asked to reset for the second
+    rollout. One line, exit 2; the first correction stays in its store, and the command run again resumes from it
+    (here: asked for 1 correction, it only builds the residual store)."""
+    from terdagger.robots.cell import ScriptedHand
+
+    torch.set_num_threads(1)
+    prompt = ScriptedHand.prompt
+
+    def prompt_then_lose(self, kind, text):
+        prompt(self, kind, text)
+        if kind == "reset" and sum(k == "reset" for k, _ in self.prompts) == 2:
+            self.sim.server.cleanup()  # the robot's end of the connection goes away
+
+    monkeypatch.setattr(ScriptedHand, "prompt", prompt_then_lose)
+    ckpt, out = tiny_base(tmp_path), tmp_path / "cell"
+    args = ("robot", "dagger", "--policy", ckpt, "--out", out, "--threshold", "-1", "--estop-in-hand")
+    rc, _, err = run_cli(capsys, *args, "--cell", cell_config(tmp_path), "--corrections", "2")
+    line = one_line_error(rc, err, "lost")
+    assert "connection to the robot" in line and "run the command again to resume" in line
+    corr = EpisodeStore.open(out / "corrections.zarr")  # verified: intact
+    assert len(corr) == 1 and corr.episode_meta(0)["alarm_step"] == 1
+    monkeypatch.setattr(ScriptedHand, "prompt", prompt)
+    rc, stdout, err = run_cli(capsys, *args, "--cell", cell_config(tmp_path, "cell2.toml"), "--corrections", "1")
+    assert rc == 0, err
+    assert len(EpisodeStore.open(out / "residual_n20_pre-transition-human-post.zarr")) == 1

@@ -3,7 +3,8 @@
 A user error is a wrong option or input (a missing checkpoint or store, a bad value, a store of another task, a
 checkpoint of another policy type), never a bug: an internal error keeps its traceback. The command catches the
 classes of :func:`user_errors`, each a ``ValueError`` raised by the package for what its caller passed (plus
-``FileNotFoundError``: a path that does not exist), and nothing broader.
+``FileNotFoundError``: a path that does not exist; and a real robot that cannot be reached, was lost or stopped on
+a fault nothing recovered from: the robot's state, not the program's), and nothing broader.
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ USER_ERROR_CLASSES = (
     ("terdagger.seeds", "SealedSeedError"),  # sealed test seeds without --sealed
     ("terdagger.training.datasets", "DatasetError"),  # a store the policy type cannot train on
     ("terdagger.training.loop", "RunDirError"),  # a run directory that holds a run without --resume, ...
+    ("terdagger.robots.franka", "RobotConnectionError"),  # a robot unreachable or lost (outside a cell session)
+    ("terdagger.robots.franka", "RobotFaultError"),  # a robot stopped on a fault that nothing recovered from
 )
 
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from terdagger.cameras import CameraError
 from terdagger.cell.config import CellConfig, load_cell_config
-from terdagger.cell.env import CellEnv, CellError, make_rig
+from terdagger.cell.env import CellEnv, CellError, make_rig, robot_errors
 
 
 def require_estop(cfg: CellConfig, confirmed: bool) -> None:
@@ -73,7 +73,8 @@ class Session:
 @contextlib.contextmanager
 def session(cfg: CellConfig, image_hw: tuple[int, int] | None, max_steps: int | None = None) -> Iterator[Session]:
     """Open the cameras (with ``image_hw``; a missing one fails before the robot is touched), connect the robot,
-    open the person's input; on the way out stop the robot and close everything, whatever happened."""
+    open the person's input; on the way out stop the robot and close everything, whatever happened. A lost
+    connection, or a robot fault nothing recovered from, anywhere in the session is one ``CellError`` line."""
     rig = None
     if image_hw is not None:
         rig = make_rig(cfg, image_hw)
@@ -87,7 +88,8 @@ def session(cfg: CellConfig, image_hw: tuple[int, int] | None, max_steps: int | 
         person = make_person(cfg, sim)
         if rig is not None and image_hw is not None:  # (a rig is made for an image_hw)
             env = CellEnv(cfg, robot, rig, person, image_hw, max_steps)
-        yield Session(cfg, robot, sim, person, env)
+        with robot_errors("during the session"):
+            yield Session(cfg, robot, sim, person, env)
     finally:
         for close in (
             getattr(rig, "close", None),
@@ -232,18 +234,18 @@ def robot_collect(
     with session(cfg, image_hw) as s:
         assert s.env is not None  # (a session opened with image_hw has its cameras, so an env)
         store = EpisodeStore.open_or_create(out, meta=meta, image_hw=image_hw, image_codec=DEFAULT_LOSSY)
-        attempt = 1 + max((store.episode_meta(i).get("attempt", -1) for i in range(len(store))), default=-1)
-        while len(store) < episodes:
-            if attempt >= max_attempts_factor * episodes:
-                raise CellError(f"only {len(store)} of {episodes} demonstrations after {attempt} attempts")
-            rows, m = record_demonstration(
-                s.env, s.person, seed + attempt, mode, s.env.approach_phase, s.env.compliant_gains,
-                cfg.inputs.hand_over(),
-            )  # fmt: skip
-            if rows is not None:
-                store.add_episode(rows, {**m, "attempt": attempt, "success": True, "termination": "success"})
-            attempt += 1
-        store.close()
+        with store:  # the writer's lock is given up however the session ends (a resume in this process appends)
+            attempt = 1 + max((store.episode_meta(i).get("attempt", -1) for i in range(len(store))), default=-1)
+            while len(store) < episodes:
+                if attempt >= max_attempts_factor * episodes:
+                    raise CellError(f"only {len(store)} of {episodes} demonstrations after {attempt} attempts")
+                rows, m = record_demonstration(
+                    s.env, s.person, seed + attempt, mode, s.env.approach_phase, s.env.compliant_gains,
+                    cfg.inputs.hand_over(),
+                )  # fmt: skip
+                if rows is not None:
+                    store.add_episode(rows, {**m, "attempt": attempt, "success": True, "termination": "success"})
+                attempt += 1
     return EpisodeStore.open(out, verify=False)
 
 

@@ -14,20 +14,25 @@ has no privileged state, the person judges. ``"jam"`` is the measured force abov
 for ``jam_hold_steps`` steps, as in simulation; ``"fault"`` a robot fault (reaction, refused target).
 
 A camera that stalls or fails, or a lost connection, stops the robot and raises :class:`CellError` (one line).
+After an episode that ended in a robot fault, the next ``reset`` tells the person what the fault was (prompt
+``fault``), waits for READY, clears the fault (``robot.clear_fault()``: libfranka's error recovery) and goes on; a
+fault that cannot be cleared, or no confirmation, is one ``CellError`` line.
 ``ee_wrench`` is tared at every reset (``[robot] tare_wrench``): the wrench measured at rest at the start pose is
 subtracted, as the FR3's estimate carries a load-model bias of a few N.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
+from collections.abc import Iterator
 
 import numpy as np
 
 from terdagger.cameras import CameraError, CameraRig
 from terdagger.env_contract import EpisodeClock
-from terdagger.errors import UsageError
+from terdagger.errors import UsageError, one_line
 from terdagger.experts import PHASE_INSERT, PHASE_REPOSITION
 from terdagger.geometry import quat_conj, quat_rotate, validate_pose
 from terdagger.teleop.events import FAILURE, READY, SUCCESS, wait_for
@@ -51,6 +56,23 @@ SEED_Y_STREAM = 23  # the socket's y offset asked of the person: numpy.random.de
 class CellError(UsageError):
     """The cell cannot go on (camera missing or stalled, robot unreachable or lost, a policy fault); the robot has
     been stopped. One line, exit status 2 on the command line."""
+
+
+@contextlib.contextmanager
+def robot_errors(doing: str) -> Iterator[None]:
+    """A lost connection or a robot fault raised while ``doing`` as one :class:`CellError` line (the robot stops on
+    its own: a lost connection ends in the arm's communication reflex, a fault has already stopped it)."""
+    from terdagger.robots.franka import RobotConnectionError, RobotFaultError
+
+    try:
+        yield
+    except RobotConnectionError as exc:
+        raise CellError(
+            f"{one_line(exc)} ({doing}); the arm stops on its own when commands stop arriving; what is stored is kept: "
+            "run the command again to resume"
+        ) from None
+    except RobotFaultError as exc:
+        raise CellError(f"robot fault {doing}: {one_line(exc)}; the robot stopped") from None
 
 
 def make_camera(key: str, section, image_hw: tuple[int, int], seed: int = 0):
@@ -93,6 +115,7 @@ class CellEnv(EpisodeClock):
         self._jam_count = 0
         self._wrench_bias = np.zeros(6)
         self.halted: str | None = None
+        self.recovered_faults: list[str] = []  # the faults cleared at a reset, in order
         self.last_frame_age_s: dict[str, float] = {}
         try:
             rig.start()  # (a no-op for cameras already started)
@@ -113,7 +136,8 @@ class CellEnv(EpisodeClock):
         self._stop_robot()
 
     def _observation(self) -> tuple[dict, dict[str, float]]:
-        s = self.robot.read_state()
+        with robot_errors("reading the robot state"):
+            s = self.robot.read_state()
         t_state = time.monotonic()
         try:
             frames = self.rig.read(t_state)
@@ -132,16 +156,17 @@ class CellEnv(EpisodeClock):
         return obs, frames.age_s
 
     def _run(self, action: np.ndarray):
-        from terdagger.robots.franka import RobotConnectionError, RobotFaultError
+        """Send ``action`` and let the robot run one step: ``(report, None)``, or ``(None, fault)`` when the robot
+        refused the target or stopped on a fault (a lost connection raises ``CellError``)."""
+        from terdagger.robots.franka import RobotFaultError
 
-        try:
-            report = self.robot.set_target(action)
-            self.robot.run(POLICY_DT_S)
-            return report, None
-        except RobotConnectionError as exc:
-            raise CellError(str(exc)) from None
-        except (RobotFaultError, ValueError) as exc:
-            return None, " ".join(str(exc).split())
+        with robot_errors("while moving"):
+            try:
+                report = self.robot.set_target(action)
+                self.robot.run(POLICY_DT_S)
+                return report, None
+            except (RobotFaultError, ValueError) as exc:
+                return None, one_line(exc)
 
     def socket_offset_for_seed(self, seed: int | None) -> float:
         """The socket's y offset [m] the person is asked to set for ``seed`` (0 without ``randomise_y_m``)."""
@@ -164,11 +189,13 @@ class CellEnv(EpisodeClock):
         self.socket_pose = self.nominal_socket_pose.copy()
         self.socket_pose[1] += dy
         where = f" at y {1e3 * dy:+.1f} mm from nominal" if dy else ""
-        self.robot.set_gains(self.gains)
+        with robot_errors("while resetting"):
+            self._recover()
+            self.robot.set_gains(self.gains)
+            pose = np.asarray(self.robot.read_state().ee_pose, dtype=np.float64)
         start = self.cfg.start_pose(self.socket_pose)
         self._steps, self._jam_count = 0, 0
         # move up first (out of the socket), then across, then wait for the person
-        pose = np.asarray(self.robot.read_state().ee_pose, dtype=np.float64)
         lifted = pose.copy()
         lifted[2] = max(pose[2], start[2])
         for waypoint in (lifted, start):
@@ -183,11 +210,35 @@ class CellEnv(EpisodeClock):
             samples = []
             for _ in range(TARE_STEPS):
                 self._hold_step(start)
-                samples.append(self.robot.read_state().ee_wrench)
+                with robot_errors("while taring the wrench"):
+                    samples.append(self.robot.read_state().ee_wrench)
             self._wrench_bias = np.mean(samples, axis=0)
         self._steps, self._jam_count = 0, 0
         obs, ages = self._observation()
         return obs, self._info(None, False, ages, [], None)
+
+    def _recover(self) -> None:
+        """If the robot is stopped on a fault (the last episode ended in ``"fault"``): tell the person what it was,
+        wait for READY (FAILURE or no answer: one ``CellError`` line), clear it (libfranka's error recovery)."""
+        self.robot.read_state()  # a lost connection raises here, before the person is asked anything
+        fault = self.robot.fault
+        if fault is None:
+            return
+        what = " ".join(str(fault).split())
+        self.person.prompt(
+            "fault", f"the robot stopped: {what}. Make the cell safe, then READY (Enter) to recover and go on (f: stop)"
+        )
+        got = wait_for((READY, FAILURE), self._idle_step, 30000)
+        if got != READY:
+            raise CellError(f"the robot stopped ({what}) and the person did not confirm the recovery")
+        self.robot.clear_fault()
+        self.recovered_faults.append(what)
+        log.info("recovered from a robot fault: %s", what)
+
+    def _idle_step(self) -> list[str]:
+        """One 50 Hz step without commanding the robot (it is stopped): the person's marks."""
+        time.sleep(POLICY_DT_S)
+        return self.person.poll()
 
     def _hold_step(self, pose: np.ndarray) -> list[str]:
         _, fault = self._run(pose)
@@ -202,7 +253,8 @@ class CellEnv(EpisodeClock):
             _, fault = self._run(pose)
             if fault is not None:
                 raise CellError(f"robot fault while moving to the start pose: {fault}")
-            s = self.robot.read_state()
+            with robot_errors("while moving to the start pose"):
+                s = self.robot.read_state()
             if np.linalg.norm(s.ee_pose[:3] - pose[:3]) < tol_m and np.linalg.norm(s.ee_twist[:3]) < 0.005:
                 return
         raise CellError(f"the arm did not reach {np.round(pose[:3], 4).tolist()} within {max_steps} steps")
@@ -247,7 +299,8 @@ class CellEnv(EpisodeClock):
         """Estimated, not privileged: (depth of the TCP below the socket's top [m], its lateral distance from the
         socket axis [m]) from the measured TCP (the plug tip: Desk's end effector) and this episode's socket pose
         (the nominal one, moved as the person was asked). Off by however far the person placed the socket."""
-        p = np.asarray(self.robot.read_state().ee_pose[:3], dtype=np.float64)
+        with robot_errors("reading the robot state"):
+            p = np.asarray(self.robot.read_state().ee_pose[:3], dtype=np.float64)
         p_socket = quat_rotate(quat_conj(self.socket_pose[3:]), p - self.socket_pose[:3])
         return float(-p_socket[2]), float(np.hypot(p_socket[0], p_socket[1]))
 

@@ -173,68 +173,71 @@ def collect_corrections(cfg: CollectConfig, progress=None, runner=None, env=None
     store = EpisodeStore.open_or_create(
         cfg.out, meta=meta, image_hw=hw, extra_keys={"base_action": pose_key()}, image_codec=cfg.image_codec
     )
-    log_path = Path(cfg.out).with_suffix(".rollouts.jsonl")
-    log = read_jsonl(log_path)
-    stored_seeds = {store.episode_meta(i)["seed"] for i in range(len(store))}
-    done_seeds = {r["seed"] for r in log} | stored_seeds
-    seed = max(done_seeds, default=cfg.seed0 - 1) + 1
-    thresholds = None
-    detector: Detector | OracleTrigger
-    if cfg.trigger == "force":  # the online detector (terdagger.detect), its thresholds from detect-eval
-        thresholds = detector_thresholds(cfg.policy, cfg.task, cfg.detector, cfg.threshold)
-        used = {t for t in map(_log_thresholds, log) if t is not None}
-        if used and used != {json.dumps(thresholds, sort_keys=True)}:
-            raise UsageError(
-                f"{cfg.out}: its rollouts were collected with detector thresholds {', '.join(sorted(used))}, not "
-                f"{json.dumps(thresholds, sort_keys=True)}: resume with the same thresholds (thresholds.json, "
-                "--threshold) or collect into a new store"
-            )
-        detector = detector_from_thresholds(cfg.detector, thresholds)
-    else:
-        detector = OracleTrigger(env)
-    n_exec = runner.base.n_exec
-    answered = answered_interventions(log, stored_seeds)
-    while answered < cfg.corrections:
-        if seed - cfg.seed0 >= cfg.max_rollouts:
-            raise RuntimeError(
-                f"{answered} answered interventions after {cfg.max_rollouts} rollouts: the detector rarely "
-                "fires; lower the threshold or raise max_rollouts"
-            )
-        rng = np.random.default_rng([seed, 11])
-        holder: dict = {}
+    try:  # the writer's lock is given up however the collection ends: the next round (or stage, or a resume)
+        # in this process may append to it
+        log_path = Path(cfg.out).with_suffix(".rollouts.jsonl")
+        log = read_jsonl(log_path)
+        stored_seeds = {store.episode_meta(i)["seed"] for i in range(len(store))}
+        done_seeds = {r["seed"] for r in log} | stored_seeds
+        seed = max(done_seeds, default=cfg.seed0 - 1) + 1
+        thresholds = None
+        detector: Detector | OracleTrigger
+        if cfg.trigger == "force":  # the online detector (terdagger.detect), its thresholds from detect-eval
+            thresholds = detector_thresholds(cfg.policy, cfg.task, cfg.detector, cfg.threshold)
+            used = {t for t in map(_log_thresholds, log) if t is not None}
+            if used and used != {json.dumps(thresholds, sort_keys=True)}:
+                raise UsageError(
+                    f"{cfg.out}: its rollouts were collected with detector thresholds {', '.join(sorted(used))}, not "
+                    f"{json.dumps(thresholds, sort_keys=True)}: resume with the same thresholds (thresholds.json, "
+                    "--threshold) or collect into a new store"
+                )
+            detector = detector_from_thresholds(cfg.detector, thresholds)
+        else:
+            detector = OracleTrigger(env)
+        n_exec = runner.base.n_exec
+        answered = answered_interventions(log, stored_seeds)
+        while answered < cfg.corrections:
+            if seed - cfg.seed0 >= cfg.max_rollouts:
+                raise RuntimeError(
+                    f"{answered} answered interventions after {cfg.max_rollouts} rollouts: the detector rarely "
+                    "fires; lower the threshold or raise max_rollouts"
+                )
+            rng = np.random.default_rng([seed, 11])
+            holder: dict = {}
 
-        def on_alarm(env_, obs, info, rollout):
-            depth, lateral = env_.insertion_error()
-            holder["oracle_false_alarm"] = bool(lateral <= env_.task.capture_range_m and depth < 0.0)
-            holder["correction"] = corrector(env_, obs, rng)
-            return {"success": holder["correction"].success}
+            def on_alarm(env_, obs, info, rollout):
+                depth, lateral = env_.insertion_error()
+                holder["oracle_false_alarm"] = bool(lateral <= env_.task.capture_range_m and depth < 0.0)
+                holder["correction"] = corrector(env_, obs, rng)
+                return {"success": holder["correction"].success}
 
-        r = run_policy(env, runner, seed, detector=detector, on_alarm=on_alarm, record_images=True)
-        rec = {"seed": seed, "termination": r.termination, "alarm_step": r.alarm_step, "steps": r.steps}
-        if thresholds is not None:
-            rec.update(detector=cfg.detector, thresholds=thresholds)
-        corr = holder.get("correction")
-        if corr is not None:
-            rec.update(correction_success=corr.success, oracle_false_alarm=holder["oracle_false_alarm"])
-            answered += 1
-        if corr is not None and corr.success:
-            assert r.alarm_step is not None  # (a correction is made on an alarm)
-            rows, ep_meta = correction_episode(r.arrays, r.steps + 1, corr, base, n_exec)
-            store.add_episode(
-                rows,
-                {
-                    "seed": seed,
-                    "alarm_step": int(r.alarm_step),
-                    **ep_meta,
-                    "oracle_false_alarm": holder["oracle_false_alarm"],
-                    "trigger": cfg.trigger,
-                },
-            )
-        append_jsonl(log_path, rec)
-        if corr is not None and progress:
-            progress()
-        seed += 1
-    store.close()  # give up the writer's lock: the next round (or stage) in this process may append to it
+            r = run_policy(env, runner, seed, detector=detector, on_alarm=on_alarm, record_images=True)
+            rec = {"seed": seed, "termination": r.termination, "alarm_step": r.alarm_step, "steps": r.steps}
+            if thresholds is not None:
+                rec.update(detector=cfg.detector, thresholds=thresholds)
+            corr = holder.get("correction")
+            if corr is not None:
+                rec.update(correction_success=corr.success, oracle_false_alarm=holder["oracle_false_alarm"])
+                answered += 1
+            if corr is not None and corr.success:
+                assert r.alarm_step is not None  # (a correction is made on an alarm)
+                rows, ep_meta = correction_episode(r.arrays, r.steps + 1, corr, base, n_exec)
+                store.add_episode(
+                    rows,
+                    {
+                        "seed": seed,
+                        "alarm_step": int(r.alarm_step),
+                        **ep_meta,
+                        "oracle_false_alarm": holder["oracle_false_alarm"],
+                        "trigger": cfg.trigger,
+                    },
+                )
+            append_jsonl(log_path, rec)
+            if corr is not None and progress:
+                progress()
+            seed += 1
+    finally:
+        store.close()
     return EpisodeStore.open(cfg.out, verify=False)  # every episode was validated by add_episode above
 
 

@@ -54,4 +54,10 @@ class Robot(abc.ABC):
 
     @property
     @abc.abstractmethod
-    def fault(self) -> str | None: ...
+    def fault(self) -> str | None:
+        """Why the robot stopped on its own (latched until :meth:`clear_fault`), or None."""
+
+    @abc.abstractmethod
+    def clear_fault(self) -> None:
+        """Recover after a fault (real: libfranka's error recovery) and clear the latch; tracking starts again at
+        the next target, from the measured pose."""

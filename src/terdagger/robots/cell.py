@@ -95,11 +95,11 @@ class LoopbackFrankySim:
 
 
 class ScriptedHand:
-    """A dry run's person (a :class:`terdagger.teleop.Person`): answers ``reset`` and ``replay`` with READY and
-    ``outcome`` with SUCCESS after ``wait_polls`` polls; on ``takeover`` or ``demo`` it marks the start, then pushes
-    the hand toward ``goal_offset_m`` from where it was (a spring ``k_n_m`` with damping ``d_n_s_m``, at most
-    ``max_force_n``, in simulation time), and marks the end once the hand has stayed within ``tol_m`` of the goal
-    for ``settle_s`` (or after ``timeout_s`` of simulation time)."""
+    """A dry run's person (a :class:`terdagger.teleop.Person`): answers ``reset``, ``replay`` and ``fault`` with
+    READY and ``outcome`` with SUCCESS after ``wait_polls`` polls; on ``takeover`` or ``demo`` it marks the start,
+    then pushes the hand toward ``goal_offset_m`` from where it was (a spring ``k_n_m`` with damping ``d_n_s_m``,
+    at most ``max_force_n``, in simulation time), and marks the end once the hand has stayed within ``tol_m`` of the
+    goal for ``settle_s`` (or after ``timeout_s`` of simulation time)."""
 
     def __init__(
         self,
@@ -128,7 +128,7 @@ class ScriptedHand:
 
     def prompt(self, kind: str, text: str) -> None:
         self.prompts.append((kind, text))
-        if kind in ("reset", "replay"):
+        if kind in ("reset", "replay", "fault"):
             self._later(READY)
         elif kind == "outcome":
             self._later(SUCCESS)

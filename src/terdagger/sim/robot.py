@@ -198,6 +198,10 @@ class SimRobot(Robot):
     def fault(self) -> str | None:
         return self.controller.fault
 
+    def clear_fault(self) -> None:
+        """Clear a latched fault and start tracking again at the current pose (the controller's ``reset``)."""
+        self.controller.clear_fault(self.tcp_pose())
+
     def stop(self) -> None:
         """Hold the current pose (target := current TCP pose)."""
         self.controller.set_target(self.tcp_pose())

@@ -89,8 +89,9 @@ def record_demonstration(
         if stop:
             break
     holder.obs = obs
-    if kinesthetic and outcome != "fault":
-        hand_back(env, holder, nominal, compliant, T.handback_steps)
+    handed_back = not kinesthetic or outcome == "fault" or hand_back(env, holder, nominal, compliant, T.handback_steps)
+    if not handed_back and outcome is None:  # a fault on the way back: no outcome is asked of a stopped robot
+        outcome = "fault"
     if outcome is None:
         holder.pose = np.asarray(holder.obs["ee_pose"], dtype=np.float64).copy()
         person.prompt("outcome", "demonstration done: s success, f failure, r re-record")

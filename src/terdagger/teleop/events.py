@@ -9,7 +9,8 @@ or the keyboard.
 
 Prompt kinds: ``reset`` (put the socket back, then READY), ``takeover`` (MARK to start a correction), ``guide``
 (MARK again to end it), ``demo`` (MARK to start a demonstration), ``outcome`` (SUCCESS, FAILURE or RERECORD),
-``replay`` (READY before a taught demonstration is replayed).
+``replay`` (READY before a taught demonstration is replayed), ``fault`` (the robot stopped on a fault: READY to
+recover and go on, FAILURE to stop).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import numpy as np
 
 MARK, SUCCESS, FAILURE, RERECORD, READY = "mark", "success", "failure", "rerecord", "ready"
 EVENTS = (MARK, SUCCESS, FAILURE, RERECORD, READY)
-PROMPTS = ("reset", "takeover", "guide", "demo", "outcome", "replay")
+PROMPTS = ("reset", "takeover", "guide", "demo", "outcome", "replay", "fault")
 
 # keyboard teleoperation: key -> (axis, sign) of the normalised twist command
 TELEOP_KEYS: Mapping[str, tuple[int, float]] = {

@@ -78,13 +78,17 @@ def guidance_ends(info: dict) -> tuple[bool, str | None]:
     return MARK in marks, None
 
 
-def hand_back(env, holder: Holder, nominal, compliant, steps: int) -> None:
-    """Ramp the stiffness from zero to ``nominal`` over ``steps`` while holding the measured pose."""
+def hand_back(env, holder: Holder, nominal, compliant, steps: int) -> bool:
+    """Ramp the stiffness from zero to ``nominal`` over ``steps`` while holding the measured pose. False (the ramp
+    stopped where it was) when the robot faulted on the way: the next reset recovers it."""
     holder.pose = np.asarray(holder.obs["ee_pose"], dtype=np.float64).copy()
     for i in range(1, steps + 1):
         env.robot.set_gains(ramp_gains(nominal, compliant, i / steps))
         holder()
+        if holder.info.get("termination") == "fault":
+            return False
     env.robot.set_gains(nominal)
+    return True
 
 
 class HumanCorrector:
@@ -141,8 +145,11 @@ class HumanCorrector:
             if stop:
                 break
         holder.obs = obs
-        if kinesthetic and outcome != "fault":
-            hand_back(env, holder, nominal, self.compliant, T.handback_steps)
+        handed_back = (
+            not kinesthetic or outcome == "fault" or hand_back(env, holder, nominal, self.compliant, T.handback_steps)
+        )
+        if not handed_back and outcome is None:  # a fault on the way back: no outcome is asked of a stopped robot
+            outcome = "fault"
         if outcome is None:
             holder.pose = np.asarray(holder.obs["ee_pose"], dtype=np.float64).copy()
             self.person.prompt("outcome", "correction done: s success, f failure, r re-record")
