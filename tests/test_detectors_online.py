@@ -271,6 +271,34 @@ def test_the_budget_counts_answered_interventions_failed_corrections_included(tm
     assert answered_interventions([json.loads(x) for x in log_path.read_text().splitlines()]) == 3
 
 
+def test_a_rerecorded_correction_is_not_an_answer_and_its_rollout_is_redone(tmp_path):
+    """The person marks the first correction for re-recording (``r``): it is logged (``rerecord``), not counted and
+    not stored, and the same seed is rolled out again; that correction answers the budget of 1."""
+    import json
+
+    from terdagger.experiments.dagger import CollectConfig, answered_interventions, collect_corrections, rollout_stats
+    from terdagger.experts import Correction, HumanModel, correct
+    from terdagger.teleop import RERECORD
+
+    _, ckpt = _tiny_base(tmp_path)
+    calls = []
+
+    def first_rerecorded(env, obs, rng):
+        calls.append(env.steps)
+        return Correction(termination=RERECORD) if len(calls) == 1 else correct(env, obs, rng, HumanModel())
+
+    out = tmp_path / "corr.zarr"
+    ticks = []
+    cfg = CollectConfig("usb", str(ckpt), str(out), corrections=1, threshold=-1.0)  # alarms at the first step
+    store = collect_corrections(cfg, progress=lambda: ticks.append(1), corrector=first_rerecorded)
+    log = [json.loads(x) for x in out.with_suffix(".rollouts.jsonl").read_text().splitlines()]
+    assert [bool(r.get("rerecord")) for r in log] == [True, False]
+    assert log[0]["seed"] == log[1]["seed"] == store.episode_meta(0)["seed"] == cfg.seed0  # redone, not skipped
+    assert len(calls) == 2 and len(ticks) == 1 and len(store) == 1 and answered_interventions(log) == 1
+    stats = rollout_stats(out)
+    assert (stats["rollouts"], stats["interventions"], stats["rerecorded"]) == (1, 1, 1)
+
+
 def test_thresholds_of_a_detector_and_of_a_combined_one():
     from terdagger.detect import detector_from_thresholds, make_detector, thresholds_of
 

@@ -44,6 +44,7 @@ from terdagger.experts import HumanModel, correct
 from terdagger.experts.scripted import PHASE_INSERT, PHASE_REPOSITION, ScriptedExpert
 from terdagger.jsonl import append_jsonl, read_jsonl
 from terdagger.seeds import ROLLOUT_SEED0, ROUND_SEED_STRIDE
+from terdagger.teleop.events import RERECORD
 
 OBS_KEYS = ("front", "wrist", "ee_pose", "ee_wrench", "joint_pos", "joint_vel", "joint_torque")
 IMAGE_KEYS = OBS_KEYS[:2]
@@ -58,7 +59,8 @@ class CollectConfig:
     task: str
     policy: str  # base checkpoint
     out: str  # corrections store
-    corrections: int = 50  # answered interventions (the human budget; failed corrections count, unstored)
+    corrections: int = 50  # answered interventions (the human budget; failed corrections count, unstored;
+    # a re-recorded one does not: its rollout is discarded and redone)
     trigger: str = "force"
     threshold: float | None = None  # force threshold; None: thresholds.json beside the checkpoint
     detector: str = "force"  # trigger "force": the online detector (terdagger.detect; "a+b": either alarms)
@@ -141,8 +143,10 @@ def correction_episode(arrays: dict, n_b: int, corr, base, n_exec: int) -> tuple
 def collect_corrections(cfg: CollectConfig, progress=None, runner=None, env=None, corrector=None) -> EpisodeStore:
     """Roll out until ``cfg.corrections`` interventions were answered (resuming an interrupted collection): the
     human budget, false alarms included. An answered correction that inserts is stored in ``cfg.out``; one the
-    human fails is logged (``correction_success: false``) and counted, but not stored. ``progress()`` is called
-    once per answered intervention.
+    human fails is logged (``correction_success: false``) and counted, but not stored. A correction the person
+    marks for re-recording (termination ``RERECORD``: the attempt was botched, not the insertion) is not an answer:
+    it is logged with ``rerecord: true``, not counted, and the rollout of the same seed is done again (every
+    attempt counts against ``max_rollouts``). ``progress()`` is called once per answered intervention.
 
     ``corrector(env, obs, rng) -> terdagger.experts.Correction`` is the human source; the default is the
     simulated kinesthetic human (``terdagger.experts.correct`` with ``cfg.human``). A real set-up passes one
@@ -178,7 +182,8 @@ def collect_corrections(cfg: CollectConfig, progress=None, runner=None, env=None
         log_path = Path(cfg.out).with_suffix(".rollouts.jsonl")
         log = read_jsonl(log_path)
         stored_seeds = {store.episode_meta(i)["seed"] for i in range(len(store))}
-        done_seeds = {r["seed"] for r in log} | stored_seeds
+        done_seeds = {r["seed"] for r in log if not r.get("rerecord")} | stored_seeds
+        rerecords = sum(bool(r.get("rerecord")) for r in log)
         seed = max(done_seeds, default=cfg.seed0 - 1) + 1
         thresholds = None
         detector: Detector | OracleTrigger
@@ -197,7 +202,7 @@ def collect_corrections(cfg: CollectConfig, progress=None, runner=None, env=None
         n_exec = runner.base.n_exec
         answered = answered_interventions(log, stored_seeds)
         while answered < cfg.corrections:
-            if seed - cfg.seed0 >= cfg.max_rollouts:
+            if seed - cfg.seed0 + rerecords >= cfg.max_rollouts:
                 raise RuntimeError(
                     f"{answered} answered interventions after {cfg.max_rollouts} rollouts: the detector rarely "
                     "fires; lower the threshold or raise max_rollouts"
@@ -216,6 +221,10 @@ def collect_corrections(cfg: CollectConfig, progress=None, runner=None, env=None
             if thresholds is not None:
                 rec.update(detector=cfg.detector, thresholds=thresholds)
             corr = holder.get("correction")
+            if corr is not None and corr.termination == RERECORD:  # discarded: the same seed again
+                append_jsonl(log_path, {**rec, "rerecord": True})
+                rerecords += 1
+                continue
             if corr is not None:
                 rec.update(correction_success=corr.success, oracle_false_alarm=holder["oracle_false_alarm"])
                 answered += 1
@@ -243,13 +252,16 @@ def collect_corrections(cfg: CollectConfig, progress=None, runner=None, env=None
 
 def answered_interventions(log: list[dict], stored_seeds: Iterable[int] = ()) -> int:
     """How many interventions a collection's rollout log (and its store's seeds) answered: the rollouts with an
-    alarm, and any stored correction whose log line was lost (a crash between storing and logging)."""
-    return len({r["seed"] for r in log if r.get("alarm_step") is not None} | set(stored_seeds))
+    alarm (a re-recorded correction's excepted), and any stored correction whose log line was lost (a crash
+    between storing and logging)."""
+    answered = {r["seed"] for r in log if r.get("alarm_step") is not None and not r.get("rerecord")}
+    return len(answered | set(stored_seeds))
 
 
 def rollout_stats(corrections_path: str | Path) -> dict:
     """Interventions and alarms of a collection, from its rollout log."""
-    log = read_jsonl(Path(corrections_path).with_suffix(".rollouts.jsonl"))
+    full_log = read_jsonl(Path(corrections_path).with_suffix(".rollouts.jsonl"))
+    log = [r for r in full_log if not r.get("rerecord")]
     alarms = [r for r in log if r.get("alarm_step") is not None]
     thresholds = next((t for t in map(logged_thresholds, log) if t), None)
     return {
@@ -257,6 +269,7 @@ def rollout_stats(corrections_path: str | Path) -> dict:
         "interventions": len(alarms),
         "successful_corrections": sum(bool(r.get("correction_success")) for r in alarms),
         "oracle_false_alarms": sum(bool(r.get("oracle_false_alarm")) for r in alarms),
+        "rerecorded": len(full_log) - len(log),  # corrections discarded and done again (not in the counts above)
         "no_alarm_success": sum(r["termination"] == "success" for r in log if r.get("alarm_step") is None),
         "no_alarm_failure": sum(r["termination"] != "success" for r in log if r.get("alarm_step") is None),
         # the detector thresholds the rollouts ran with (one store never mixes two), and the force detector's
