@@ -8,6 +8,7 @@ import os
 import numpy as np
 import pytest
 import torch
+from tiny_policies import near_the_start
 
 from terdagger.detect import DetectorStep, make_detector
 from terdagger.experiments.evaluate import evaluate_policy, make_runner, run_lockstep
@@ -150,6 +151,7 @@ def test_a_non_finite_row_stops_only_its_environment(recorded):
 
 def _checkpoints(tmp_path):
     base, res = _policies("tiny")
+    near_the_start(base)  # rolled out: its targets near the start pose, inside the workspace box
     return (str(save_checkpoint(tmp_path / "base.pt", base.model)),
             str(save_checkpoint(tmp_path / "res.pt", res.model)))
 

@@ -154,7 +154,9 @@ def _tiny_base(tmp_path):
     tiny = {"image_hw": (48, 64), "cnn_channels": (8, 8, 8), "d_model": 32, "n_heads": 2, "dim_feedforward": 32,
             "chunk_size": 10, "n_encoder_layers": 1, "n_decoder_layers": 1, "n_vae_encoder_layers": 1,
             "latent_dim": 4}
-    pol = build_policy(dataclasses.replace(policy_config("cpu", "base"), **tiny))
+    from tiny_policies import near_the_start
+
+    pol = near_the_start(build_policy(dataclasses.replace(policy_config("cpu", "base"), **tiny)))
     return pol, save_checkpoint(tmp_path / "run" / "last.pt", pol.model)
 
 

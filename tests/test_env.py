@@ -55,11 +55,31 @@ def env():
     e.close()
 
 
-@pytest.mark.parametrize("bad", [[0.5, 0, 0.3, np.nan, 1, 0, 0], [0.5, 0, 0.3, 0.2, 0.2, 0, 0], [0.5, 0, 0.3]])
-def test_bad_action_is_rejected(env, bad):
+def test_an_action_of_the_wrong_shape_is_rejected(env):
     env.reset(seed=0)
-    with pytest.raises(ValueError):
-        env.step(np.array(bad))
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.array([0.5, 0, 0.3]))
+
+
+@pytest.mark.parametrize("bad", [
+    [0.5, 0, 0.3, np.nan, 1, 0, 0],  # NaN
+    [0.5, 0, 0.3, 0.2, 0.2, 0, 0],  # not a unit quaternion
+    "far",  # 6 cm below the workspace box
+])  # fmt: skip
+def test_a_refused_action_ends_the_episode_as_a_fault(env, bad):
+    """The real robot's rule (``robots.safety.check_target``): the robot refuses the target, latches a fault and
+    holds; the episode ends as ``"fault"``, as the sim's other faults do, and the next reset clears it."""
+    obs, _ = env.reset(seed=0)
+    if bad == "far":
+        bad = obs["ee_pose"].copy()
+        bad[2] = env.robot.controller.limits.workspace_lo_m[2] - 0.06
+    refused = env.robot.n_refused_targets
+    obs, _, terminated, truncated, info = env.step(np.array(bad))
+    assert terminated and not truncated and info["termination"] == "fault" and not info["success"]
+    assert env.robot.fault.startswith("refused target") and env.robot.n_refused_targets == refused + 1
+    assert np.all(np.isfinite(obs["ee_pose"]))
+    env.reset(seed=0)
+    assert env.robot.fault is None
 
 
 def test_negated_quaternion_is_the_same_action(env):
@@ -78,10 +98,13 @@ def test_negated_quaternion_is_the_same_action(env):
 def test_target_outside_workspace_is_clipped_and_reported(env):
     obs, info = env.reset(seed=0)
     a = obs["ee_pose"].copy()
-    a[2] = -0.5  # through the table
-    obs, _, _, _, info = env.step(a)
-    assert info["target_clipped"]
-    assert np.all(env.robot.controller.target[:3] >= env.robot.controller.limits.workspace_lo_m - 1e-12)
+    lo = env.robot.controller.limits.workspace_lo_m
+    a[2] = lo[2] - 0.04  # into the table, within the 5 cm that are clipped (beyond: refused)
+    clipped = env.robot.n_clipped_targets
+    obs, _, terminated, _, info = env.step(a)
+    assert info["target_clipped"] and not terminated and env.robot.n_clipped_targets == clipped + 1
+    assert np.all(env.robot.controller.target[:3] >= lo - 1e-12)
+    assert env.robot.controller.target[2] == pytest.approx(lo[2])
     a[2] = 0.3
     _, _, _, _, info = env.step(a)
     assert not info["target_clipped"]

@@ -63,21 +63,22 @@ def cell_config(tmp_path: Path, name: str = "cell.toml", **replace: str) -> Path
     return path
 
 
-def tiny_base(tmp_path: Path, nan: bool = False) -> Path:
-    """An untrained tiny base policy whose normaliser is fitted around the start pose, so that its outputs stay
-    within millimetres of it (a bad, not a dangerous, policy); ``nan``: its output layer makes NaN."""
+def tiny_base(tmp_path: Path, nan: bool = False, start: np.ndarray = START, name: str = "base.pt") -> Path:
+    """An untrained tiny base policy whose normaliser is fitted around ``start`` (default the cell's start pose), so
+    that its outputs stay within millimetres of it (a bad, not a dangerous, policy); ``nan``: its output layer makes
+    NaN."""
     torch.manual_seed(0)
     cfg = dataclasses.replace(policy_config("cpu", "base"), **TINY)
     pol = build_policy(cfg)
     rng = np.random.default_rng(0)
-    poses = np.tile(START, (50, 1))
+    poses = np.tile(start, (50, 1))
     poses[:, :3] += rng.normal(0.0, 5e-4, (50, 3))
     pol.model.normalizer.load_stats(fit_stats({"ee_pose": poses, "action": poses, "ee_wrench": rng.normal(0, 0.1, (50, 6))}))
     if nan:
         with torch.no_grad():
             for p in pol.model.parameters():
                 p.fill_(float("nan"))
-    return save_checkpoint(tmp_path / ("nan.pt" if nan else "base.pt"), pol.model)
+    return save_checkpoint(tmp_path / ("nan.pt" if nan else name), pol.model)
 
 
 def run_cli(capsys, *argv) -> tuple[int, str, str]:
@@ -139,14 +140,17 @@ def test_dry_run_robot_dagger_records_a_correction_and_trains_a_residual(dry_run
 
 def test_collect_corrections_writes_the_same_store_on_both_environments(dry_run, tmp_path):
     """The same ``collect_corrections`` with the simulator and its simulated human: the two stores have the same
-    keys, dtypes and episode meta keys."""
+    keys, dtypes and episode meta keys. (The simulator's policy is fitted around the simulator's start pose: the
+    cell's lies 5 cm above the simulated cell's workspace box, where the robot refuses targets.)"""
     from terdagger.experiments.dagger import CollectConfig, collect_corrections
     from terdagger.sim import InsertionEnv
 
+    sim_start = np.array([0.5, 0.0, 0.33, 0.0, 1.0, 0.0, 0.0])  # usb: 30 cm above the socket's top
+    ckpt = tiny_base(tmp_path, start=sim_start, name="sim_base.pt")
     env = InsertionEnv("usb", image_hw=(48, 64))
     try:
         sim_store = collect_corrections(
-            CollectConfig("usb", str(dry_run["ckpt"]), str(tmp_path / "sim.zarr"), 1, "force", -1.0), env=env
+            CollectConfig("usb", str(ckpt), str(tmp_path / "sim.zarr"), 1, "force", -1.0), env=env
         )
     finally:
         env.close()

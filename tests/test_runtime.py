@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from tiny_policies import near_the_start
 
 from terdagger.detect import make_detector
 from terdagger.experiments.detection import markdown, save_thresholds, load_threshold, score_rollout, summarise
@@ -32,7 +33,7 @@ def _threads():
 
 def tiny_base(tmp_path, kind="base"):
     cfg = dataclasses.replace(policy_config("cpu", kind), **TINY)
-    pol = build_policy(cfg)
+    pol = near_the_start(build_policy(cfg))  # its targets near the start pose, inside the workspace box
     return pol, save_checkpoint(tmp_path / f"{kind}.pt", pol.model)
 
 
@@ -99,7 +100,9 @@ def test_nan_policy_output_stops_the_robot_safely(tmp_path, env):
 
 def test_evaluate_policy_counts_and_interval(tmp_path):
     _, path = tiny_base(tmp_path, "act")
-    res = evaluate_policy("usb", path, episodes=2, max_steps=5)
+    # one environment at a time: the rollout below is then the same to the last bit (a batched policy call sums in
+    # another order, 1e-5 mm apart after 5 steps)
+    res = evaluate_policy("usb", path, episodes=2, max_steps=5, batch=1)
     assert res.seeds == [100_000, 100_001] and res.success == [False, False]
     assert res.terminations == ["timeout", "timeout"]
     lo, hi = res.ci95

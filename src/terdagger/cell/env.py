@@ -34,7 +34,7 @@ from terdagger.cameras import CameraError, CameraRig
 from terdagger.env_contract import EpisodeClock
 from terdagger.errors import UsageError, one_line
 from terdagger.experts import PHASE_INSERT, PHASE_REPOSITION
-from terdagger.geometry import quat_conj, quat_rotate, validate_pose
+from terdagger.geometry import quat_conj, quat_rotate
 from terdagger.teleop.events import FAILURE, READY, SUCCESS, wait_for
 
 log = logging.getLogger(__name__)
@@ -260,7 +260,7 @@ class CellEnv(EpisodeClock):
         raise CellError(f"the arm did not reach {np.round(pose[:3], 4).tolist()} within {max_steps} steps")
 
     def step(self, action):
-        action = validate_pose(action, "action")
+        action = np.asarray(action, dtype=np.float64)  # a non-finite or far target: the robot refuses it, a fault
         if action.shape != (7,):
             raise ValueError(f"action must have shape (7,) [x, y, z, qw, qx, qy, qz], got {action.shape}")
         report, fault = self._run(action)

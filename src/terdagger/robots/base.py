@@ -38,7 +38,9 @@ class Robot(abc.ABC):
 
     @abc.abstractmethod
     def set_target(self, pose: np.ndarray) -> TargetReport:
-        """Absolute TCP target pose (7,); validated and clipped to the workspace by the controller."""
+        """Absolute TCP target pose (7,), checked by :func:`terdagger.robots.safety.check_target` on every robot:
+        clipped onto the workspace box within 5 cm of it (and counted); malformed, non-finite or farther outside:
+        refused (:class:`~terdagger.robots.safety.TargetRefused` raised, the robot holds and stops, fault latched)."""
 
     @abc.abstractmethod
     def set_gains(self, gains: ImpedanceGains) -> None:

@@ -8,7 +8,9 @@ controller for 20 physics steps of 1 ms. Observation (a dict): ``front``, ``wris
 Termination (``info["termination"]``): ``"success"`` (plug tip deeper than the task's success depth, within
 ``success_lateral_m`` of the socket axis: the plug is in the holes, not down beside the socket block),
 ``"jam"`` (the estimated force above ``jam_force_n`` for ``jam_hold_steps`` steps), ``"fault"`` (the controller
-stopped on a fault) — all ``terminated``; ``"timeout"`` after ``max_steps`` — ``truncated``.
+stopped on a fault, or the robot refused the action: non-finite, or more than 5 cm outside the workspace box, the
+rule of the real robot, ``terdagger.robots.safety``) — all ``terminated``; ``"timeout"`` after ``max_steps`` —
+``truncated``.
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ from gymnasium.utils import seeding
 
 from terdagger.control import ImpedanceGains, SafetyLimits
 from terdagger.env_contract import EpisodeClock
-from terdagger.geometry import quat_conj, quat_exp, quat_mul, quat_rotate, quat_to_mat, validate_pose
+from terdagger.geometry import quat_conj, quat_exp, quat_mul, quat_rotate, quat_to_mat
+from terdagger.robots.safety import TargetRefused
 from terdagger.seeds import SOCKET_BINS, socket_bin
 from terdagger.sim.render import CameraRenderer
 from terdagger.sim.robot import SimRobot, solve_ik
@@ -204,10 +207,13 @@ class InsertionEnv(EpisodeClock, gym.Env):
 
     # --- stepping -----------------------------------------------------------------------------------------
     def step(self, action):
-        action = validate_pose(action, "action")
+        action = np.asarray(action, dtype=np.float64)
         if action.shape != (7,):
             raise ValueError(f"action must have shape (7,) [x, y, z, qw, qx, qy, qz], got {action.shape}")
-        report = self.robot.set_target(action)
+        try:
+            clipped = self.robot.set_target(action).clipped
+        except TargetRefused:  # the robot latched a fault: this step ends the episode as "fault"
+            clipped = False
         for _ in range(CONTROL_STEPS_PER_ACTION):
             self.robot.control_step()
             if self.robot.data.ncon:
@@ -227,7 +233,7 @@ class InsertionEnv(EpisodeClock, gym.Env):
             termination = "jam"
         elif self._steps >= self.max_steps:
             termination = "timeout"
-        info = self._info(termination, report.clipped, p_socket_tip)
+        info = self._info(termination, clipped, p_socket_tip)
         reward = 1.0 if termination == "success" else 0.0
         terminated = termination in ("success", "jam", "fault")
         truncated = termination == "timeout"

@@ -22,6 +22,7 @@ from terdagger.control import CartesianImpedanceController, ImpedanceGains, Safe
 from terdagger.control._kernel import gravity_torque, pose_from_site, within_open_range
 from terdagger.geometry import validate_pose
 from terdagger.robots.base import Robot, RobotState
+from terdagger.robots.safety import REFUSE_OUTSIDE_M, TargetRefused, check_target
 from terdagger.sim._step import STATUS_OUTSIDE_RANGE, pack_constants, sense_and_control
 from terdagger.sim.sensors import JointTorqueSensor
 
@@ -53,6 +54,7 @@ class SimRobot(Robot):
         filter_hz: float = 30.0,
         q_nullspace: np.ndarray | None = None,
         quat_ref: np.ndarray | None = None,
+        refuse_outside_m: float = REFUSE_OUTSIDE_M,
     ) -> None:
         self.model = model
         self.data = mujoco.MjData(model)
@@ -61,6 +63,9 @@ class SimRobot(Robot):
         self.estimator = WrenchEstimator(N_ARM, self.control_dt_s, filter_hz)
         self.tcp_site = model.site("tcp").id
         self.quat_ref = np.array([0.0, 1.0, 0.0, 0.0]) if quat_ref is None else np.asarray(quat_ref, dtype=float)
+        self.refuse_outside_m = float(refuse_outside_m)
+        self.n_clipped_targets = 0
+        self.n_refused_targets = 0
         if model.nv != N_ARM:
             raise ValueError(f"SimRobot expects a model with exactly {N_ARM} dofs (the arm), got nv={model.nv}")
         self._J = np.zeros((6, N_ARM))
@@ -184,7 +189,21 @@ class SimRobot(Robot):
 
     # --- commands ----------------------------------------------------------------------------------------------
     def set_target(self, pose: np.ndarray) -> TargetReport:
-        return self.controller.set_target(pose)
+        """Check ``pose`` (7,) with the rule ``FrankaRobot`` applies (:func:`terdagger.robots.safety.check_target`):
+        a target less than ``refuse_outside_m`` outside the workspace box is clipped onto it and counted
+        (``n_clipped_targets``); a malformed or non-finite one, or one farther outside, is refused: the fault is
+        latched (the controller holds against gravity with joint damping, the episode ends as ``"fault"``) and
+        :class:`~terdagger.robots.safety.TargetRefused` is raised."""
+        try:
+            checked = check_target(pose, self.controller.limits, self.refuse_outside_m)
+        except TargetRefused as exc:
+            self.n_refused_targets += 1
+            if self.controller.fault is None:
+                self.controller.fault = f"refused target: {exc}"
+            raise
+        self.n_clipped_targets += checked.clipped
+        report = self.controller.set_target(checked.target)
+        return TargetReport(target=report.target, clipped=checked.clipped, requested=np.asarray(pose, dtype=float))
 
     def set_gains(self, gains: ImpedanceGains) -> None:
         """Set the gains the law blends toward (``gains_time_constant_s``). Leaving zero stiffness on any axis
