@@ -198,3 +198,25 @@ def test_a_lost_connection_reading_the_state_is_one_line():
             env.step(cfg.start_pose())
     finally:
         env.close()
+
+
+def test_every_frame_age_of_an_episode_is_in_its_log():
+    """``episode_log()["frame_age_ms"]``: one age per camera and observation since the reset (the reset's own
+    observation, then every step), in ms; the reset's hold steps before it are not the episode's."""
+    cfg = load_cell_config(CONFIG)
+    robot = _HeldRobot(cfg.start_pose())
+    cams = [FakeCamera("front", (24, 32), fps=100.0), FakeCamera("wrist", (24, 32), fps=100.0)]
+    person = ScriptedPerson({"reset": [[(3, "ready")]]})
+    env = CellEnv(cfg, robot, CameraRig(cams, max_age_s=0.5), person, (24, 32))
+    try:
+        _, info = env.reset(seed=0)
+        infos = [info] + [env.step(cfg.start_pose())[4] for _ in range(4)]
+        log = env.episode_log()["frame_age_ms"]
+        assert sorted(log) == ["front", "wrist"] and all(len(v) == 5 for v in log.values())
+        for key, ages in log.items():
+            np.testing.assert_allclose(ages, [1e3 * i["frame_age_s"][key] for i in infos], atol=0.05)
+        assert all(0 <= a < 500 for a in log["front"])
+        env.reset(seed=1)
+        assert all(len(v) == 1 for v in env.episode_log()["frame_age_ms"].values())
+    finally:
+        env.close()

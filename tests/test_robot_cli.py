@@ -126,6 +126,10 @@ def test_dry_run_robot_dagger_records_a_correction_and_trains_a_residual(dry_run
     # kinesthetic: each action is where the person took the TCP next
     np.testing.assert_allclose(ep["action"][n_b:-1], ep["ee_pose"][n_b + 1 :], atol=1e-9)
     assert ep["front"].shape[1:] == (48, 64, 3) and ep["front"].std() > 10  # fake camera frames, not blank
+    (line,) = [__import__("json").loads(x) for x in (out / "corrections.rollouts.jsonl").read_text().splitlines()]
+    ages = line["frame_age_ms"]  # every step's frame ages: the rollout's, the hold, the correction, the hand-back
+    assert sorted(ages) == ["front", "wrist"] and len(ages["front"]) == len(ages["wrist"]) > len(ep["ee_pose"])
+    assert all(0 <= a <= 2000 for a in ages["front"])
     summary = __import__("json").loads((out / "robot_dagger.json").read_text())
     assert summary["interventions"]["successful_corrections"] == 1
     assert all(0 <= a["median_s"] <= 0.2 for a in summary["frame_age_s"].values())

@@ -23,6 +23,11 @@ class EpisodeClock:
         self._steps = 0
         self._jam_count = 0
 
+    def episode_log(self) -> dict:
+        """What the environment logs about the episode since ``reset``, beyond the rollout's arrays: JSON-ready,
+        added to the episode's line of a rollout log. Nothing in simulation; the cell's frame ages."""
+        return {}
+
     @property
     def steps(self) -> int:
         """Policy steps since ``reset`` or the last ``begin_intervention`` (the budget ``max_steps`` counts)."""

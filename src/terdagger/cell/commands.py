@@ -181,7 +181,8 @@ def robot_eval(
     cfg: CellConfig, policy: str, residual=None, episodes: int = 10, seed0: int = 0, max_steps: int | None = None
 ) -> dict:
     """Roll the policy out ``episodes`` times; the person marks success or failure (or the cell's jam rule,
-    timeout, fault ends an episode). Returns per-episode outcomes and frame ages."""
+    timeout, fault ends an episode). Returns per-episode outcomes with every frame's age (``frame_age_ms``), and
+    the session's age summary."""
     from terdagger.experiments.evaluate import make_runner
     from terdagger.experiments.stats import wilson_interval
     from terdagger.runtime import run_policy
@@ -197,7 +198,7 @@ def robot_eval(
             if r.termination == "policy_fault":
                 raise CellError(f"episode {i}: {s.env.halted}; the robot stopped")
             out["episodes"].append({"seed": seed0 + i, "success": bool(r.success), "termination": r.termination,
-                                    "steps": int(r.steps)})  # fmt: skip
+                                    "steps": int(r.steps), **s.env.episode_log()})  # fmt: skip
         out["frame_age_s"] = s.env.rig.age_summary()
     k = sum(e["success"] for e in out["episodes"])
     out["success_rate"] = k / max(1, episodes)

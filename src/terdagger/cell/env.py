@@ -8,7 +8,9 @@ DAgger code call (``reset``, ``step``, ``begin_intervention``, ``steps``, ``inse
 
 One step: ``robot.set_target(action)``, ``robot.run(0.02)`` (franky's 1 kHz impedance loop underneath), read the
 robot state, then the newest frame of every camera: each frame's age relative to that state is in
-``info["frame_age_s"]`` (and the rig keeps every age, ``rig.age_summary()``). The person's marks of the step are
+``info["frame_age_s"]``, every age of the episode is in ``episode_log()["frame_age_ms"]`` (one list per camera,
+from the observation ``reset`` returns on, [ms] to 0.1 ms: what the rollout logs record), and the rig keeps every
+age of the session (``rig.age_summary()``). The person's marks of the step are
 in ``info["marks"]``; SUCCESS / FAILURE end the episode (``termination`` ``"success"`` / ``"failure"``): the cell
 has no privileged state, the person judges. ``"jam"`` is the measured force above the task's ``jam_force_n``
 for ``jam_hold_steps`` steps, as in simulation; ``"fault"`` a robot fault (reaction, refused target).
@@ -117,6 +119,7 @@ class CellEnv(EpisodeClock):
         self.halted: str | None = None
         self.recovered_faults: list[str] = []  # the faults cleared at a reset, in order
         self.last_frame_age_s: dict[str, float] = {}
+        self._episode_ages_ms: dict[str, list[float]] = {}
         try:
             rig.start()  # (a no-op for cameras already started)
         except CameraError as exc:
@@ -153,6 +156,8 @@ class CellEnv(EpisodeClock):
             joint_torque=s.tau_j_nm,
         )
         self.last_frame_age_s = frames.age_s
+        for key, age_s in frames.age_s.items():
+            self._episode_ages_ms.setdefault(key, []).append(round(1e3 * float(age_s), 1))
         return obs, frames.age_s
 
     def _run(self, action: np.ndarray):
@@ -214,6 +219,7 @@ class CellEnv(EpisodeClock):
                     samples.append(self.robot.read_state().ee_wrench)
             self._wrench_bias = np.mean(samples, axis=0)
         self._steps, self._jam_count = 0, 0
+        self._episode_ages_ms = {}
         obs, ages = self._observation()
         return obs, self._info(None, False, ages, [], None)
 
@@ -294,6 +300,11 @@ class CellEnv(EpisodeClock):
             "marks": list(marks),
             "fault": fault,
         }
+
+    def episode_log(self) -> dict:
+        """``{"frame_age_ms": {camera: [age of each observation's frame since reset, ms]}}`` (policy steps, holds,
+        the person's correction and the hand-back alike: every ``step``)."""
+        return {"frame_age_ms": {k: list(v) for k, v in self._episode_ages_ms.items()}}
 
     def insertion_error(self) -> tuple[float, float]:
         """Estimated, not privileged: (depth of the TCP below the socket's top [m], its lateral distance from the

@@ -218,6 +218,7 @@ def collect_corrections(cfg: CollectConfig, progress=None, runner=None, env=None
 
             r = run_policy(env, runner, seed, detector=detector, on_alarm=on_alarm, record_images=True)
             rec = {"seed": seed, "termination": r.termination, "alarm_step": r.alarm_step, "steps": r.steps}
+            rec.update(env.episode_log())  # (the cell: every frame's age; nothing in simulation)
             if thresholds is not None:
                 rec.update(detector=cfg.detector, thresholds=thresholds)
             corr = holder.get("correction")
