@@ -249,3 +249,41 @@ def test_a_connection_lost_mid_session_is_one_line_and_keeps_the_store(tmp_path,
     rc, stdout, err = run_cli(capsys, *args, "--cell", cell_config(tmp_path, "cell2.toml"), "--corrections", "1")
     assert rc == 0, err
     assert len(EpisodeStore.open(out / "residual_n20_pre-transition-human-post.zarr")) == 1
+
+
+def test_robot_detect_eval_calibrates_on_the_persons_marks(tmp_path, capsys, monkeypatch):
+    """`terdagger robot detect-eval`: detect-eval's flow on the dry-run cell. The scripted person marks the first
+    rollout a success at its 6th step and the second a failure at its 12th; the failure, which never touched
+    anything (franky-sim's wrench is zero), is labelled as a timeout without contact is, so `stall` is calibrated
+    on it and `force_stalled` (which needs a jam) is not; thresholds.json is written beside the policy."""
+    import json
+
+    from terdagger.robots.cell import ScriptedHand
+    from terdagger.teleop import FAILURE, SUCCESS
+
+    torch.set_num_threads(1)
+    prompt = ScriptedHand.prompt
+
+    def prompt_and_mark(self, kind, text):
+        prompt(self, kind, text)
+        if kind == "reset":  # READY on the 4th poll, the tare polls 5 times, then one poll per step
+            first = sum(k == "reset" for k, _ in self.prompts) == 1
+            with self._lock:
+                self._events.append((14, SUCCESS) if first else (20, FAILURE))
+
+    monkeypatch.setattr(ScriptedHand, "prompt", prompt_and_mark)
+    ckpt, out = tiny_base(tmp_path), tmp_path / "det"
+    rc, stdout, err = run_cli(capsys, "robot", "detect-eval", "--cell", cell_config(tmp_path), "--policy", ckpt,
+                              "--episodes", "2", "--out", out, "--max-steps", "20", "--estop-in-hand")  # fmt: skip
+    assert rc == 0, err
+    assert "2 episodes, 1 failures; thresholds saved beside the policy" in stdout
+    data = json.loads((out / "detection_usb.json").read_text())
+    eps = data["episodes"]
+    assert [(e["termination"], e["outcome"], e["steps"]) for e in eps] == [
+        ("success", "success", 6), ("failure", "timeout_no_contact", 12)]  # fmt: skip
+    assert all(len(e["frame_age_ms"]["front"]) == e["steps"] + 1 for e in eps)  # every step's frame ages
+    saved = json.loads((ckpt.parent / "thresholds.json").read_text())["usb"]
+    assert set(saved) == {"kl", "recon", "position", "force", "stall"}
+    assert 0 < saved["stall"] < max(eps[1]["traces"]["stall"])
+    assert data["summary"]["by_outcome"]["force_stalled"]["note"] == "no jam episode to calibrate on"
+    assert (out / "detection_usb.md").exists() and (out / "detection_usb.png").exists()

@@ -15,7 +15,7 @@
     terdagger import        a LeRobot v3.0 dataset into an episode store
     terdagger store convert an episode store rewritten with another image codec (jpeg, webp, lossless)
     terdagger view          one episode as a self-contained HTML page (video, wrench, detector, poses)
-    terdagger robot ACTION  on a real cell (--cell CONFIG): check, collect, eval, dagger
+    terdagger robot ACTION  on a real cell (--cell CONFIG): check, collect, eval, detect-eval, dagger
     terdagger fleet         N cells supervised by M humans, allocation policies, web dashboard, fleet metrics
 
 Each option's name, default and help is written once, in its dataclass: ``terdagger.options`` (demo, tasks,
@@ -429,6 +429,14 @@ def _cmd_robot(opts: RobotOptions) -> int:
         store = cell.robot_collect(cfg, opts.out, opts.episodes, opts.input, opts.image_size, seed)
         print(f"{opts.out}: {len(store)} demonstrations, {store.num_steps} steps")
         return 0
+    if opts.action == "detect-eval":
+        assert opts.out is not None  # (RobotOptions checks that detect-eval has --out)
+        seed = DEV_SEED0 if opts.seed0 is None else opts.seed0
+        summary = cell.robot_detect_eval(cfg, str(opts.policy), opts.episodes, opts.out, seed, opts.stride,
+                                         opts.max_steps)  # fmt: skip
+        saved = "thresholds saved beside the policy" if summary.get("detectors") else "no thresholds saved"
+        print(f"{cfg.task} on {cfg.path}: {summary['episodes']} episodes, {summary['failures']} failures; {saved}")
+        return 0
     if opts.action == "eval":
         seed = DEV_SEED0 if opts.seed0 is None else opts.seed0
         res = cell.robot_eval(cfg, str(opts.policy), residual, opts.episodes, seed, opts.max_steps)
@@ -491,7 +499,9 @@ COMMANDS: dict[str, Command] = {
     "fleet": Command(
         FleetOptions, "N cells supervised by M humans: help queue, allocation, dashboard, metrics", _cmd_fleet
     ),
-    "robot": Command(RobotOptions, "on a real cell (--cell CONFIG): check, collect, eval, dagger", _cmd_robot),
+    "robot": Command(
+        RobotOptions, "on a real cell (--cell CONFIG): check, collect, eval, detect-eval, dagger", _cmd_robot
+    ),
 }
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")

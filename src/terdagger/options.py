@@ -34,7 +34,7 @@ VideoCodec = Literal["auto", "av1", "h264"]  # terdagger.data.lerobot: "auto" an
 FloatDtype = Literal["exact", "float32"]  # terdagger.data.lerobot.FloatDtype
 StoreAction = Literal["convert"]  # what `terdagger store` does
 ImageCodecType = Literal["jpeg", "webp", "lossless"]  # terdagger.data.image_codec.IMAGE_CODEC_TYPES
-RobotAction = Literal["check", "collect", "eval", "dagger"]  # what `terdagger robot` does
+RobotAction = Literal["check", "collect", "eval", "detect-eval", "dagger"]  # what `terdagger robot` does
 HumanInput = Literal["kinesthetic", "teleop"]  # terdagger.teleop.MODES
 AllocationName = Literal["fifo", "score", "cur", "random"]  # terdagger.fleet.allocation.ALLOCATIONS
 Pace = Literal["auto", "realtime", "fast"]  # how the fleet's sim clock runs against the wall clock
@@ -596,7 +596,8 @@ class RobotOptions:
     (docs/real_robot.md). check: connect, read the robot state and the cameras without moving, print latencies,
     frame ages and the wrench bias. collect: a person records demonstrations (teach mode at zero stiffness, then
     replayed under impedance control; or teleoperated) into an episode store. eval: roll a policy out, the person
-    marks success or failure. dagger: base rollouts with the force detector, a person corrects at each alarm,
+    marks success or failure. detect-eval: `terdagger detect-eval` on the cell (the person marks the outcomes;
+    thresholds.json beside the policy). dagger: base rollouts with the force detector, a person corrects at each alarm,
     then the residual samples (train them with `terdagger train --policy residual`). Nothing moves until the
     user stop is confirmed in hand (--estop-in-hand, or estop_in_hand = true in the config).
 
@@ -605,19 +606,20 @@ class RobotOptions:
     """
 
     action: tyro.conf.Positional[Annotated[RobotAction, tyro.conf.arg(metavar="ACTION")]]
-    """what to do: check, collect, eval or dagger"""
+    """what to do: check, collect, eval, detect-eval or dagger"""
     cell: Path
     """the cell config (TOML: robot address, gains, socket pose, workspace, cameras, inputs)"""
     estop_in_hand: bool = False
     """confirm that the user stop is in hand (needed before collect, eval, dagger move the arm)"""
     policy: Path | None = None
-    """base policy checkpoint (eval, dagger)"""
+    """base policy checkpoint (eval, detect-eval, dagger)"""
     residual: tuple[Path, ...] = ()
     """residual checkpoint(s) rolled out with the base (eval, dagger)"""
     out: Path | None = None
-    """collect: the episode store; eval: the result JSON (optional); dagger: the output folder"""
+    """collect: the episode store; eval: the result JSON (optional); detect-eval: the folder of its tables and
+    figure; dagger: the output folder"""
     episodes: int = 10
-    """demonstrations (collect) or trials (eval)"""
+    """demonstrations (collect) or trials (eval, detect-eval)"""
     corrections: int = 10
     """corrections to collect (dagger)"""
     threshold: float | None = None
@@ -636,16 +638,18 @@ class RobotOptions:
     """how long check reads [s]"""
     n_points: int = 20
     """alignment points of the residual samples (dagger)"""
+    stride: int = 5
+    """steps between KL / reconstruction evaluations (detect-eval)"""
     max_rollouts: int = 400
     """stop a dagger collection after this many rollouts"""
 
     def __post_init__(self) -> None:
-        check_at_least(self, 1, "episodes", "corrections", "max_steps", "n_points", "max_rollouts")
+        check_at_least(self, 1, "episodes", "corrections", "max_steps", "n_points", "max_rollouts", "stride")
         if not (math.isfinite(self.seconds) and self.seconds > 0):
             raise ValueError(f"seconds must be a finite number > 0, got {self.seconds}")
-        if self.action in ("eval", "dagger") and self.policy is None:
+        if self.action in ("eval", "detect-eval", "dagger") and self.policy is None:
             raise ValueError(f"robot {self.action} needs --policy")
-        if self.action in ("collect", "dagger") and self.out is None:
+        if self.action in ("collect", "detect-eval", "dagger") and self.out is None:
             raise ValueError(f"robot {self.action} needs --out")
         if self.threshold is not None and not math.isfinite(self.threshold):
             raise ValueError(f"threshold must be a finite number, got {self.threshold}")

@@ -1,4 +1,4 @@
-"""The ``terdagger robot`` commands on a cell config: ``check``, ``collect``, ``eval``, ``dagger``.
+"""The ``terdagger robot`` commands on a cell config: ``check``, ``collect``, ``eval``, ``detect-eval``, ``dagger``.
 
 None moves the arm before the operator has confirmed that the user stop (e-stop) is in hand: ``--estop-in-hand``
 or ``estop_in_hand = true`` in the cell config. ``check`` only reads. Every failure the operator can act on (an
@@ -104,10 +104,12 @@ def session(cfg: CellConfig, image_hw: tuple[int, int] | None, max_steps: int | 
 
 class GuardedRunner:
     """A policy runner whose NaN / inf output halts the cell: the robot stops and the next episode is refused
-    (``CellEnv.halt``), so a broken policy is one error, not a run of faulted episodes."""
+    (``CellEnv.halt``), so a broken policy is one error, not a run of faulted episodes. ``fatal``: raise that
+    ``CellError`` at once instead of ending the episode as ``"policy_fault"`` (for a flow that goes on from episode
+    to episode without looking at terminations)."""
 
-    def __init__(self, runner, env: CellEnv) -> None:
-        self._runner, self._env = runner, env
+    def __init__(self, runner, env: CellEnv, fatal: bool = False) -> None:
+        self._runner, self._env, self._fatal = runner, env, fatal
 
     def step(self, obs):
         from terdagger.policies import PolicyOutputError
@@ -116,6 +118,8 @@ class GuardedRunner:
             return self._runner.step(obs)
         except PolicyOutputError as exc:
             self._env.halt(f"the policy output is not finite ({' '.join(str(exc).split())})")
+            if self._fatal:
+                raise CellError(f"{self._env.halted}; the robot stopped") from None
             raise
 
     def __getattr__(self, name):
@@ -204,6 +208,40 @@ def robot_eval(
     out["success_rate"] = k / max(1, episodes)
     out["ci95"] = list(wilson_interval(k, episodes))
     return out
+
+
+# --- detect-eval ----------------------------------------------------------------------------------------------
+
+
+def robot_detect_eval(
+    cfg: CellConfig,
+    policy: str,
+    episodes: int,
+    out: Path,
+    seed0: int,
+    stride: int = 5,
+    max_steps: int | None = None,
+    console=None,
+) -> dict:
+    """``terdagger detect-eval``'s flow (:func:`terdagger.experiments.detection.detect_eval`) on the cell: the base
+    policy's rollouts without intervention, the person marking success or failure, every detector scored, the
+    thresholds chosen and merged into ``thresholds.json`` beside the policy under the cell's task (as the
+    simulation's detect-eval writes them: a calibration on the cell replaces that task's entry). The outcome labels
+    the outcome-calibrated detectors need come from the person's marks and the cell's own jam rule (module
+    docstring of ``detection``). Returns the summary."""
+    from terdagger.experiments.detection import detect_eval
+    from terdagger.experiments.evaluate import make_runner
+
+    runner = make_runner(str(policy), None)
+    hw = tuple(runner.base.policy.config.image_hw)
+    with session(cfg, hw, max_steps) as s:
+        assert s.env is not None  # (a session opened with image_hw has its cameras, so an env)
+        summary = detect_eval(
+            cfg.task, policy, episodes, out, seed0, stride, console=console, env=s.env,
+            runner=GuardedRunner(runner, s.env, fatal=True),
+        )  # fmt: skip
+        summary["frame_age_s"] = s.env.rig.age_summary()
+    return summary
 
 
 # --- collect ----------------------------------------------------------------------------------------------------

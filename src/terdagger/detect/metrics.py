@@ -284,16 +284,18 @@ def _check_failure_steps(steps: Sequence[int | None], traces: list[np.ndarray], 
 # ---------------------------------------------------------------------------- by outcome (beyond the paper)
 OUTCOMES = ("success", "jam", "timeout_contact", "timeout_no_contact", "other")
 """How an episode without intervention ended: a success, a jam (sustained contact force, the environment's
-``jam`` termination), a timeout after touching something, a timeout that never touched anything."""
+``jam`` termination), a timeout after touching something, a timeout that never touched anything. On a real cell
+(no privileged state) a failure the person marked (termination ``"failure"``) counts as a timeout does."""
 
 
 def episode_outcome(success: bool, termination: str, wrench: np.ndarray, contact_n: float = CONTACT_N) -> str:
-    """The outcome (:data:`OUTCOMES`) of an episode from its result and its measured wrenches ``(T, 6)``."""
+    """The outcome (:data:`OUTCOMES`) of an episode from its result and its measured wrenches ``(T, 6)``: a timeout,
+    or a failure the person marked on a real cell, touched something if ``|F_xyz|`` ever passed ``contact_n``."""
     if success:
         return "success"
     if termination == "jam":
         return "jam"
-    if termination == "timeout":
+    if termination in ("timeout", "failure"):
         force = np.linalg.norm(np.asarray(wrench, dtype=np.float64)[:, :3], axis=1)
         return "timeout_contact" if force.size and force.max() > contact_n else "timeout_no_contact"
     return "other"

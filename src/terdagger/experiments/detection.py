@@ -19,6 +19,15 @@ by outcome (the trusted-reproduction definitions, :func:`terdagger.detect.metric
 * ``stall``        seconds without progress in depth out of contact, at 100 % recall of the timeouts that never
   touched anything (times ``margin``);
 * ``force_stalled+stall`` an alarm from either.
+
+The environment is injected: ``detect_eval`` rolls out on simulated ``InsertionEnv`` seeds (in worker processes),
+or on the environment it is given, e.g. a real cell's ``CellEnv`` (``terdagger robot detect-eval``), one episode
+after the other, with the same scores, thresholds and files. The outcome of an episode
+(:func:`terdagger.detect.metrics.episode_outcome`) comes from its termination and measured wrench: in simulation
+from the privileged success and the environment's jam rule; on the cell success and failure are the person's
+marks, ``jam`` is the cell's own jam rule on the measured (tared) wrench, and a failure the person marked counts
+as a timeout does (``timeout_contact`` if the measured force ever passed ``CONTACT_N``, else
+``timeout_no_contact``).
 """
 
 from __future__ import annotations
@@ -81,15 +90,11 @@ def score_rollout(policy, r, stride: int = 5) -> dict[str, np.ndarray]:
     return {"kl": kl, "recon": recon, "position": position, "force": force, "force_stalled": stalled, "stall": stall}
 
 
-def _det_trial(args) -> dict:
-    task, policy_path, seed, stride, threads, max_steps = args
-    import torch
-
+def detection_episode(env, runner, seed: int, stride: int = 5, max_steps: int | None = None) -> dict:
+    """One detect-eval episode of ``runner`` (a ``ResidualRunner``, base alone) on ``env`` (an ``InsertionEnv`` or a
+    ``CellEnv``): its result, outcome, the score traces and what the environment logs (``episode_log``)."""
     from terdagger.runtime import run_policy
 
-    torch.set_num_threads(threads)
-    runner = make_runner(policy_path, None)
-    env = make_env_for(task, runner)
     r = run_policy(env, runner, seed, record_images=True, max_steps=max_steps)
     traces = score_rollout(runner.base.policy, r, stride)
     return {
@@ -99,7 +104,17 @@ def _det_trial(args) -> dict:
         "outcome": episode_outcome(r.success, str(r.termination), r.arrays["ee_wrench"]),
         "steps": int(r.steps),
         "traces": {k: v.tolist() for k, v in traces.items()},
+        **env.episode_log(),
     }
+
+
+def _det_trial(args) -> dict:
+    task, policy_path, seed, stride, threads, max_steps = args
+    import torch
+
+    torch.set_num_threads(threads)
+    runner = make_runner(policy_path, None)
+    return detection_episode(make_env_for(task, runner), runner, seed, stride, max_steps)
 
 
 def run_detection_episodes(
@@ -114,8 +129,20 @@ def run_detection_episodes(
     max_steps: int | None = None,
     backend: str = "process",
     sealed: bool = False,
+    env=None,
+    runner=None,
 ) -> list[dict]:
+    """The episodes of seeds ``seed0 ..``: on simulated ``task`` seeds in ``workers`` processes, or, with ``env``,
+    one after the other on it with ``runner`` (default: the policy's)."""
     check_unsealed(range(seed0, seed0 + episodes), sealed)
+    if env is not None:
+        runner = runner or make_runner(str(policy), None)
+        out = []
+        for i in range(episodes):
+            out.append(detection_episode(env, runner, seed0 + i, stride, max_steps))
+            if progress:
+                progress()
+        return out
     jobs = [(task, str(policy), seed0 + i, stride, threads, max_steps) for i in range(episodes)]
     out = []
     for res in parallel_map(_det_trial, jobs, workers, backend):
@@ -338,7 +365,12 @@ def detect_eval(
     max_steps: int | None = None,
     backend: str = "process",
     sealed: bool = False,
+    env=None,
+    runner=None,
 ) -> dict:
+    """Tables 2 and 3 and the thresholds of ``policy`` on ``episodes`` rollouts: in simulation (``task``'s
+    ``InsertionEnv``), or on ``env`` with ``runner`` (a real cell, see the module docstring). Writes
+    ``out/detection_TASK.{json,md,png}`` and merges the thresholds into ``thresholds.json`` beside the policy."""
     from rich.console import Console
 
     from terdagger.progress import progress_bar
@@ -348,7 +380,7 @@ def detect_eval(
     out.mkdir(parents=True, exist_ok=True)
     with progress_bar(console, f"detect-eval {task}", episodes) as advance:
         eps = run_detection_episodes(
-            task, policy, episodes, seed0, stride, workers, threads, advance, max_steps, backend, sealed
+            task, policy, episodes, seed0, stride, workers, threads, advance, max_steps, backend, sealed, env, runner
         )
     summary = summarise(task, eps)
     (out / f"detection_{task}.json").write_text(json.dumps({"summary": summary, "episodes": eps}))
