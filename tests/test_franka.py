@@ -29,6 +29,7 @@ from terdagger.robots.franka import (
     FrankaRobot,
     RobotConnectionError,
     RobotFaultError,
+    force_reaction_armed,
     force_stop_condition,
     force_stop_triggered,
     o_t_ee_from_pose,
@@ -543,3 +544,53 @@ def test_franky_motion_gets_the_simulator_laws_parameters(make_robot):
     g = robot.commanded_gains()
     np.testing.assert_allclose(g.stiffness, sim_law.gains.stiffness)
     np.testing.assert_allclose(g.damping, sim_law.gains.damping)
+
+
+def test_force_reaction_armed_except_at_zero_stiffness_on_recorded_wrenches():
+    """The force reaction is disarmed while every axis is at zero stiffness (a person guides the arm), on the
+    recorded samples of the force-stop test: the impact spike stops a stiff arm, not a guided one."""
+    impact = np.array([10.0, -5.0, -104.0, 1.0, 0.5, 0.0])
+    jammed = np.array([2.0, 9.0, -31.0, 0.4, -0.2, 0.1])
+    cases = {
+        "stiff": (ImpedanceGains.isotropic(), True),
+        "hand-back ramp, first step": (ImpedanceGains(np.r_[[80.0] * 3, [6.0] * 3], np.full(6, 17.9)), True),
+        "only rotation compliant": (ImpedanceGains(np.r_[[2000.0] * 3, [0.0] * 3], np.full(6, 10.0)), True),
+        "guided at zero stiffness": (ImpedanceGains.compliant(), False),
+    }
+    for name, (gains, armed) in cases.items():
+        assert force_reaction_armed(gains) is armed, name
+        assert (force_reaction_armed(gains) and force_stop_triggered(impact, 50.0)) is armed, name
+        assert not (force_reaction_armed(gains) and force_stop_triggered(jammed, 50.0)), name
+
+
+def test_the_force_reaction_is_disarmed_while_guided_at_zero_stiffness(sim, make_robot):
+    """On franky-sim: zero stiffness runs a tracking motion without the force reaction, the hand-back one with it
+    again (franky's reactions are fixed per motion), and the switches do not move the arm. Next test: a 0 N
+    threshold, which holds at franky-sim's zero force, fires only once the stiffness is back; a pushed arm floats
+    meanwhile."""
+    robot = make_robot()  # 50 N: never fires on franky-sim; the motions' reactions show the switch
+    robot.start()
+    assert len(robot._motion.reactions) == 1
+    here = robot.read_state().ee_pose
+    robot.set_gains(ImpedanceGains.compliant())
+    assert len(robot._motion.reactions) == 0 and robot.tracking
+    robot.run(0.3)
+    assert _dist(robot.read_state().ee_pose, here) < 2e-3  # the switch does not move the arm
+    robot.set_gains(ImpedanceGains.isotropic())
+    assert len(robot._motion.reactions) == 1
+    robot.run(0.3)
+    assert robot.fault is None and _dist(robot.read_state().ee_pose, here) < 2e-3
+
+
+def test_a_zero_newton_force_reaction_fires_only_once_the_stiffness_is_back(sim, make_robot):
+    fires = make_robot(force_stop_n=0.0, gains=ImpedanceGains.compliant())
+    fires.start()
+    fires.run(0.3)
+    p0 = fires.read_state().ee_pose
+    sim.push([0.0, 15.0, 0.0])
+    fires.run(0.15)
+    sim.push([0.0, 0.0, 0.0])
+    assert fires.fault is None and fires.read_state().ee_pose[1] - p0[1] > 0.01
+    fires.set_gains(ImpedanceGains.isotropic(400.0, 30.0))  # the first step of a hand-back
+    with pytest.raises(RobotFaultError, match="force reaction"):
+        fires.run(1.0)

@@ -32,7 +32,10 @@ Safety before anything is sent (:mod:`terdagger.robots.safety`): every target is
 workspace box or refused (then the robot holds, ramps down with ``TorqueStopMotion`` and latches a fault), and
 the reference sent to franky approaches it at bounded speed. A force reaction (``|f| >= force_stop_n`` on
 ``O_F_ext_hat_K``) and optional extra reactions replace the tracking motion by ``TorqueStopMotion`` inside the
-1 kHz loop. A lost connection or a reflex surfaces as one exception on the next call.
+1 kHz loop. The force reaction is disarmed while every axis is at zero stiffness (a person guides the arm: the
+controller then pushes with no stiffness force, whatever the person does is theirs), by switching to a tracking
+motion without it; libfranka's collision thresholds and the workspace check stay. A lost connection or a reflex
+surfaces as one exception on the next call.
 """
 
 from __future__ import annotations
@@ -160,6 +163,13 @@ def force_stop_triggered(o_f_ext_hat_k: np.ndarray, threshold_n: float) -> bool:
     sign convention: only the magnitude counts). :func:`force_stop_condition` is the same rule for franky."""
     f = np.asarray(o_f_ext_hat_k, dtype=np.float64)[:3]
     return bool(np.dot(f, f) >= threshold_n * threshold_n)
+
+
+def force_reaction_armed(gains: ImpedanceGains) -> bool:
+    """Whether the force reaction guards tracking at ``gains``: yes unless every axis has zero stiffness (the
+    person guiding the arm at zero stiffness pushes it as firmly as they need; the controller adds no stiffness
+    force, libfranka's collision reflexes and the workspace check still act)."""
+    return bool(np.any(np.asarray(gains.stiffness) > 0))
 
 
 def force_stop_condition(threshold_n: float) -> franky.Condition:
@@ -329,7 +339,8 @@ class FrankaRobot(Robot):
             connect_timeout_s: wall-clock bound on connecting.
             clip_stiffness: ``(6,)`` stiffness the error clips are computed for (see the class docstring).
             compliant_damping_floor: (N s/m, Nm s/rad) minimum damping on axes with zero stiffness.
-            force_stop_n: force-reaction threshold on ``|f|`` of ``O_F_ext_hat_K`` (None: no reaction).
+            force_stop_n: force-reaction threshold on ``|f|`` of ``O_F_ext_hat_K`` (None: no reaction; disarmed
+                while every axis is at zero stiffness, see :meth:`set_gains`).
             collision: libfranka collision thresholds.
             q_nullspace, k_null: posture task (joint target [rad], stiffness [Nm/rad], damping
                 ``2 sqrt(k_null)``) in the null space, as in ``SimRobot``; None: no posture task.
@@ -377,6 +388,8 @@ class FrankaRobot(Robot):
         self._lost = False
         self._tracking = False
         self._motion: franky.CartesianImpedanceTrackingMotion | None = None
+        self._force_armed = False  # the running motion has the force reaction
+        self._stop_reactions: dict[str, franky.Condition] = {}
         self._reaction_fired: str | None = None
         self._target = np.zeros(7)
         self._reference = np.zeros(7)
@@ -451,7 +464,8 @@ class FrankaRobot(Robot):
     def start(self, stop_reactions: Mapping[str, franky.Condition] | None = None) -> None:
         """Start impedance tracking at the measured pose. ``stop_reactions`` (name -> franky condition) add
         reactions that, like the force reaction, replace the tracking by ``TorqueStopMotion`` in the 1 kHz
-        loop and latch a fault naming them (e.g. ``{"timeout": franky.Measure.REL_TIME > 30.0}``)."""
+        loop and latch a fault naming them (e.g. ``{"timeout": franky.Measure.REL_TIME > 30.0}``); they stay
+        with this tracking (a switch of the force reaction, see :meth:`set_gains`, restarts their ``REL_TIME``)."""
         self._poll(raise_on_fault=True)
         if self._tracking:
             return
@@ -459,15 +473,34 @@ class FrankaRobot(Robot):
         if self._robot.has_errors:
             errors = self._robot.state.current_errors
             raise RobotFaultError(f"the robot reports errors: {errors}; call clear_fault()")
+        self._stop_reactions = dict(stop_reactions or {})
         pose = self.measured_pose()
-        g = self.gains
+        self._reaction_fired = None
+        motion, armed = self._tracking_motion(pose, self.gains, self.gains)
+        self._target = pose.copy()
+        self._reference = pose.copy()
+        state_ms = self._franky_state().time.to_msec()
+        self._reference_ms = state_ms
+        self._move(motion, "cannot start tracking")
+        self._motion, self._force_armed = motion, armed
+        self._tracking = True
+        self._state_ms, self._state_wall = state_ms, time.monotonic()
+        self._wait_until_running()
+
+    def _tracking_motion(
+        self, pose: np.ndarray, start: ImpedanceGains, gains: ImpedanceGains
+    ) -> tuple[franky.CartesianImpedanceTrackingMotion, bool]:
+        """franky's tracking motion at ``pose`` (7,): it starts from ``start``'s isotropic stiffness (franky's
+        constructor, with its critical damping) and blends toward ``gains``; with the force reaction unless
+        ``gains`` are compliant (:func:`force_reaction_armed`), and the extra stop reactions. Returns it and
+        whether the force reaction is armed."""
         kwargs: dict[str, Any] = {}
         if self.q_nullspace is not None and self.k_null > 0:
             d_null = 2.0 * np.sqrt(self.k_null)
             kwargs["posture_task"] = franky.PostureTask(self.q_nullspace, self.k_null, d_null)
         motion = franky.CartesianImpedanceTrackingMotion(
-            translational_stiffness=float(g.stiffness[0]),
-            rotational_stiffness=float(g.stiffness[3]),
+            translational_stiffness=float(start.stiffness[0]),
+            rotational_stiffness=float(start.stiffness[3]),
             max_delta_tau=float(self.limits.dtau_max_nm_per_step),
             lower_joint_limits=self.limits.q_min_rad,
             upper_joint_limits=self.limits.q_max_rad,
@@ -480,31 +513,29 @@ class FrankaRobot(Robot):
             gains_time_constant=self.gains_time_constant_s,
             **kwargs,
         )
-        motion.set_gains(self._franky_gains(g))
+        motion.set_gains(self._franky_gains(gains))
         motion.set_reference(franky.CartesianReference(target=franky.Affine(o_t_ee_from_pose(pose))))
-        reactions = {} if self.force_stop_n is None else {"force": force_stop_condition(self.force_stop_n)}
-        reactions.update(stop_reactions or {})
-        self._reaction_fired = None
+        reactions: dict[str, franky.Condition] = {}
+        if self.force_stop_n is not None and force_reaction_armed(gains):
+            reactions["force"] = force_stop_condition(self.force_stop_n)
+        armed = "force" in reactions
+        reactions.update(self._stop_reactions)
         for name, condition in reactions.items():
             reaction = franky.TorqueReaction(condition, franky.TorqueStopMotion())
             reaction.register_callback(_ReactionFlag(self, name))
             motion.add_reaction(reaction)
-        self._target = pose.copy()
-        self._reference = pose.copy()
-        state_ms = self._franky_state().time.to_msec()
-        self._reference_ms = state_ms
+        return motion, armed
+
+    def _move(self, motion: franky.BaseTorqueMotion, what: str) -> None:
+        """``robot.move(motion)`` asynchronously (it takes over from a running motion in the 1 kHz loop)."""
         try:
             self._robot.move(motion, asynchronous=True, cutoff_frequency=float(self.limits.torque_cutoff_hz))
         except franky.NetworkException as exc:
             self._on_lost(exc)
             raise RobotConnectionError(self._fault) from exc
         except franky.Exception as exc:
-            self._fault = f"cannot start tracking: {exc}"
+            self._fault = f"{what}: {exc}"
             raise RobotFaultError(self._fault) from exc
-        self._motion = motion
-        self._tracking = True
-        self._state_ms, self._state_wall = state_ms, time.monotonic()
-        self._wait_until_running()
 
     def set_target(self, pose: np.ndarray) -> TargetReport:
         """Check ``pose`` (7,) (see :mod:`terdagger.robots.safety`) and track it; starts tracking if stopped.
@@ -534,12 +565,25 @@ class FrankaRobot(Robot):
     def set_gains(self, gains: ImpedanceGains) -> None:
         """Change ``K`` and ``D`` (franky blends them with ``gains_time_constant_s``). Leaving zero stiffness
         on any axis first re-anchors target and reference at the measured pose, so the arm stays where the
-        person left it instead of springing back to an old target."""
+        person left it instead of springing back to an old target.
+
+        Going to zero stiffness on every axis disarms the force reaction, and leaving it arms it again
+        (:func:`force_reaction_armed`): franky's reactions are fixed per motion, so tracking goes on in a new
+        motion at the measured pose (it takes over in the 1 kHz loop, from the old gains' isotropic stiffness
+        blending toward the new gains; its damping starts at ``2 sqrt(K_old)``)."""
         new = self._checked_gains(gains)
         leaving_compliant = bool(np.any((self.gains.stiffness == 0) & (new.stiffness > 0)))
         self._poll(raise_on_fault=True)
-        self.gains = new
+        old, self.gains = self.gains, new
         if not self._tracking or self._motion is None:
+            return
+        if self.force_stop_n is not None and force_reaction_armed(new) != self._force_armed:
+            pose = self.measured_pose()
+            motion, armed = self._tracking_motion(pose, old, new)
+            self._target, self._reference = pose.copy(), pose.copy()
+            self._reference_ms = self._state_ms
+            self._move(motion, "cannot switch the tracking motion")
+            self._motion, self._force_armed = motion, armed
             return
         if leaving_compliant:
             pose = self.measured_pose()
@@ -668,6 +712,7 @@ class FrankaRobot(Robot):
                     if (
                         not self._lost
                         and self.force_stop_n is not None
+                        and self._force_armed
                         and force_stop_triggered(np.asarray(state.O_F_ext_hat_K), self.force_stop_n)
                     ):
                         reason = self._reaction_reason("force")
