@@ -287,3 +287,102 @@ def test_robot_detect_eval_calibrates_on_the_persons_marks(tmp_path, capsys, mon
     assert 0 < saved["stall"] < max(eps[1]["traces"]["stall"])
     assert data["summary"]["by_outcome"]["force_stalled"]["note"] == "no jam episode to calibrate on"
     assert (out / "detection_usb.md").exists() and (out / "detection_usb.png").exists()
+
+
+def test_robot_collect_writes_a_store_train_accepts_with_the_keys_of_a_collect_store(tmp_path, capsys):
+    """`terdagger robot collect` on the dry-run cell (a kinesthetic demonstration: the scripted person pushes the
+    compliant arm 3 cm down, the arm retraces and replays it): the store has the keys, dtypes and frame shapes of a
+    `terdagger collect` store, and `terdagger train --policy base` trains on it."""
+    torch.set_num_threads(1)
+    cell_store, sim_store = tmp_path / "cell.zarr", tmp_path / "sim.zarr"
+    rc, stdout, err = run_cli(capsys, "robot", "collect", "--cell", cell_config(tmp_path), "--out", cell_store,
+                              "--episodes", "1", "--image-size", "48x64", "--estop-in-hand")  # fmt: skip
+    assert rc == 0, err
+    assert f"{cell_store}: 1 demonstrations" in stdout
+    rc, _, err = run_cli(capsys, "collect", "--task", "usb", "--episodes", "1", "--out", sim_store,
+                         "--image-size", "48x64")  # fmt: skip
+    assert rc == 0, err
+    cell, sim = EpisodeStore.open(cell_store), EpisodeStore.open(sim_store)
+    a, b = cell.get_episode(0), sim.get_episode(0)
+    assert sorted(a) == sorted(b)
+    for k in a:
+        assert a[k].dtype == b[k].dtype and a[k].shape[1:] == b[k].shape[1:], k
+    assert cell.meta["kind"] == sim.meta["kind"] == "base" and cell.meta["task"] == sim.meta["task"] == "usb"
+    assert cell.image_codec == sim.image_codec  # JPEG 90, as `terdagger collect`
+    assert not a["intervention"].any() and a["ee_pose"][0, 2] - a["ee_pose"][-1, 2] > 0.02  # the replayed 3 cm
+    rc, _, err = run_cli(capsys, "train", "--policy", "base", "--data", cell_store, "--out", tmp_path / "base",
+                         "--epochs", "1", "--val-frac", "0", "--no-progress", "--threads", "1", *TINY_SET, "--set",
+                         "chunk_size=10")  # fmt: skip
+    assert rc == 0, err[-3000:]
+    assert (tmp_path / "base" / "last.pt").exists()
+
+
+class _SpaceMouseHand:
+    """A person at a SpaceMouse (fake reports, as pyspacemouse 1.x gives them: axes in [-1, 1], buttons) and a
+    keyboard (scripted: Enter at the reset prompt), answering the correction's prompts: left button (MARK) to take
+    over, the puck pushed down (-z) for ``down_reads`` reads, left button again to end, right button (SUCCESS)."""
+
+    def __init__(self, down_reads: int = 35) -> None:
+        from collections import deque
+
+        from terdagger.teleop import READY, ScriptedPerson, SpaceMousePerson
+
+        self.down_reads, self.script, self.state = down_reads, deque(), self._report()
+        self.reads = []
+        keys = ScriptedPerson({"reset": [[(2, READY)]]})
+        self.person = SpaceMousePerson(reader=self, keys=keys, out=open(__import__("os").devnull, "w"))
+        prompt = self.person.prompt
+
+        def on_prompt(kind, text):
+            prompt(kind, text)
+            left, right = self._report(buttons=[1, 0]), self._report(buttons=[0, 1])
+            if kind == "takeover":
+                self.script.extend([self._report(), left, self._report()])
+            elif kind == "guide":
+                self.script.extend([self._report(z=-1.0)] * self.down_reads + [left, self._report()])
+            elif kind == "outcome":
+                self.script.extend([self._report(), right, self._report()])
+
+        self.person.prompt = on_prompt
+
+    @staticmethod
+    def _report(z: float = 0.0, buttons=(0, 0)):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(x=0.0, y=0.0, z=z, roll=0.0, pitch=0.0, yaw=0.0, buttons=list(buttons))
+
+    def read(self):
+        if self.script:
+            self.state = self.script.popleft()
+        self.reads.append(self.state.z)
+        return self.state
+
+
+def test_a_teleoperated_correction_on_the_cell_from_a_spacemouse(tmp_path, capsys, monkeypatch):
+    """`robot dagger --input teleop` with a SpaceMouse's fake event stream: the stiff arm follows the target the
+    puck moves (5 cm/s, at most 1 cm ahead of the TCP), the rows record the commanded targets, the person's
+    measured poses and the phases, and the residual store is built from them."""
+    hand = _SpaceMouseHand()
+    monkeypatch.setattr("terdagger.cell.commands.make_person", lambda cfg, sim=None: hand.person)
+    torch.set_num_threads(1)
+    out = tmp_path / "cell"
+    rc, _, err = run_cli(capsys, "robot", "dagger", "--cell", cell_config(tmp_path), "--policy", tiny_base(tmp_path),
+                         "--out", out, "--corrections", "1", "--threshold", "-1", "--input", "teleop",
+                         "--estop-in-hand")  # fmt: skip
+    assert rc == 0, err
+    kinds = [k for k, _ in hand.person.prompts]
+    assert kinds == ["reset", "takeover", "guide", "outcome"]
+    corr = EpisodeStore.open(out / "corrections.zarr")
+    ep, meta = corr.get_episode(0), corr.episode_meta(0)
+    n_b = meta["n_rollout"]
+    assert ep["intervention"][n_b:].all() and (ep["source"][n_b:] == Source.CORRECTION).all()
+    targets, poses = ep["action"][n_b:], ep["ee_pose"][n_b:]
+    dz = np.diff(targets[:, 2])
+    assert (dz <= 1e-9).all() and dz.min() >= -0.05 * 0.02 - 1e-9  # down, at most 5 cm/s x 20 ms a step
+    assert targets[0, 2] - targets[-1, 2] > 0.025  # the puck pushed 35 steps: about 3.5 cm, less the lead bound
+    assert np.linalg.norm(targets[:, :3] - poses[:, :3], axis=1).max() <= 0.01 + 1e-9  # never 1 cm ahead
+    assert poses[0, 2] - poses[-1, 2] > 0.02  # the stiff arm followed
+    np.testing.assert_allclose(targets[:, [0, 1]], np.tile(targets[0, [0, 1]], (len(targets), 1)), atol=1e-9)
+    phases = ep["phase"][n_b:]
+    assert phases[0] == PHASE_REPOSITION and phases[-1] == PHASE_INSERT
+    assert len(EpisodeStore.open(out / "residual_n20_pre-transition-human-post.zarr")) == 1
