@@ -10,10 +10,10 @@ One step: ``robot.set_target(action)``, ``robot.run(0.02)`` (franky's 1 kHz impe
 robot state, then the newest frame of every camera: each frame's age relative to that state is in
 ``info["frame_age_s"]``, every age of the episode is in ``episode_log()["frame_age_ms"]`` (one list per camera,
 from the observation ``reset`` returns on, [ms] to 0.1 ms: what the rollout logs record), and the rig keeps every
-age of the session (``rig.age_summary()``). The person's marks of the step are
-in ``info["marks"]``; SUCCESS / FAILURE end the episode (``termination`` ``"success"`` / ``"failure"``): the cell
-has no privileged state, the person judges. ``"jam"`` is the measured force above the task's ``jam_force_n``
-for ``jam_hold_steps`` steps, as in simulation; ``"fault"`` a robot fault (reaction, refused target).
+age of the session (``rig.age_summary()``). The person's marks of the step are in ``info["marks"]``; SUCCESS /
+FAILURE end the episode (``termination`` ``"success"`` / ``"failure"``): the cell has no privileged state, the
+person judges. ``"jam"`` is the measured force above the task's ``jam_force_n`` for ``jam_hold_steps`` steps, as
+in simulation; ``"fault"`` a robot fault (reaction, refused target).
 
 A camera that stalls or fails, or a lost connection, stops the robot and raises :class:`CellError` (one line).
 After an episode that ended in a robot fault, the next ``reset`` tells the person what the fault was (prompt

@@ -1,7 +1,8 @@
 """External wrench estimate from joint torques: ``F = pinv(J^T) tau_ext`` (the paper's eq. 2).
 
 The wrench is the one the environment applies on the robot at the TCP, expressed in the base frame, ordered
-``[fx, fy, fz, tx, ty, tz]`` [N, Nm] — the convention of Franka's ``O_F_ext_hat_K``.
+``[fx, fy, fz, tx, ty, tz]`` [N, Nm]: the opposite sign of Franka's ``O_F_ext_hat_K`` (the robot's wrench on the
+environment; ``terdagger.robots.franka.wrench_from_o_f_ext_hat_k`` converts it).
 """
 
 from __future__ import annotations

@@ -2,7 +2,9 @@
 
 Frames and units: world = robot base frame; poses ``[x, y, z, qw, qx, qy, qz]`` of the TCP [m]; twists
 ``[v, w]`` [m/s, rad/s]; wrenches ``[fx, fy, fz, tx, ty, tz]`` [N, Nm] applied by the environment on the robot
-at the TCP, in the base frame (Franka's ``O_F_ext_hat_K``).
+at the TCP, in the base frame. That is the opposite sign of Franka's ``O_F_ext_hat_K`` (the robot's wrench on the
+environment, at the stiffness frame K): ``FrankaRobot`` reports ``-O_F_ext_hat_K`` with the moment moved from K
+to the TCP (``terdagger.robots.franka.wrench_from_o_f_ext_hat_k``).
 """
 
 from __future__ import annotations
