@@ -42,7 +42,7 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
 
 def _tuning_section(summary: dict) -> list[str]:
     """The configurations each method tried on dev seeds, with their rates, and the one it kept."""
-    from terdagger.experiments.tuning import describe
+    from terdagger.experiments.tuning import among, describe
 
     tune = summary["protocol"].get("tuning")
     if not tune:
@@ -63,8 +63,7 @@ def _tuning_section(summary: dict) -> list[str]:
         if out is None:
             rows.append([row, "–", "–"])
             continue
-        tried = "; ".join(f"{describe(c)}: {_pct(c['dev_rate'])}" for c in out["tried"]
-                          if all(c.get(k) == v for k, v in out["among"].items()))  # fmt: skip
+        tried = "; ".join(f"{describe(c)}: {_pct(c['dev_rate'])}" for c in out["tried"] if among(c, out["among"]))
         rows.append([row, tried, describe(out["choice"])])
     L += _table(["row", "tried (dev success)", "kept"], rows)
     return [*L, ""]

@@ -317,13 +317,14 @@ def _publish(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path]) -> d
     out = ctx.results.parent / "checkpoints" / ctx.results.name / p["task"]
     base, residual = inputs["policy"][0]["path"], inputs["residual"][0]["path"]
     folder = publish(out, base, (residual,), dtype=p["dtype"], overwrite=True)
-    published = (folder.base, *folder.residuals)
-    for src, dst in zip((base, residual), published, strict=True):
-        if p["dtype"] == "float32" and fingerprint(src) != fingerprint(dst):
+    files = {}
+    for src, dst in zip((base, residual), (folder.base, *folder.residuals), strict=True):
+        files[dst.name] = fingerprint(dst)
+        if p["dtype"] == "float32" and fingerprint(src) != files[dst.name]:
             raise RuntimeError(f"{dst}: its weights differ from {src}'s")
     for role, method in (("base_eval", "Base"), ("ter_eval", "TER-DAgger")):
         write_json_atomic(out / f"test_eval_{method}.json", inputs[role][0], indent=1)
-    return {"path": str(out), "files": {Path(f).name: fingerprint(f) for f in published}}
+    return {"path": str(out), "files": files}
 
 
 def _videos(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path]) -> dict:

@@ -92,11 +92,16 @@ def epoch_checkpoint(last: str | Path, epoch: int) -> Path:
     return path
 
 
+def among(candidate: dict[str, Any], restrict: dict[str, Any]) -> bool:
+    """Whether ``candidate`` has every value of ``restrict`` (a select stage's restriction, e.g. the paper head)."""
+    return all(candidate.get(k) == v for k, v in restrict.items())
+
+
 def select_candidate(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path]) -> dict:
     """The best candidate on dev seeds (the earliest of equals, so the default wins a tie), among those with the
     values ``p["among"]``. Its output, the choice, is what the trainings of the method read."""
     rates = [e["rate"] for e in inputs["candidate"]]
-    allowed = [i for i, c in enumerate(p["candidates"]) if all(c.get(k) == v for k, v in p["among"].items())]
+    allowed = [i for i, c in enumerate(p["candidates"]) if among(c, p["among"])]
     best = max(allowed, key=lambda i: (rates[i], -i))
     return {
         "choice": p["candidates"][best],
@@ -133,6 +138,7 @@ def describe(candidate: dict[str, Any]) -> str:
 __all__ = [
     "EPOCH_FRACTIONS",
     "TUNED",
+    "among",
     "candidates",
     "checkpoint_every",
     "copy_chosen",
