@@ -9,7 +9,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from terdagger.editing import REGIONS, correct_trajectory, edit_segment, pose_residual, residual_samples
+from terdagger.editing import (
+    PAPER_WEIGHTS,
+    REGIONS,
+    EditWeights,
+    correct_trajectory,
+    edit_segment,
+    pose_residual,
+    residual_samples,
+)
 from terdagger.geometry import quat_exp
 
 IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
@@ -89,12 +97,43 @@ def test_correct_trajectory_result_is_frozen_and_inputs_untouched():
 
 def test_correct_trajectory_weights_are_passed_through():
     base, _, human, _ = scenario()
-    soft = correct_trajectory(base, human, n_points=10, hard_endpoint=False, lambda_e=1.0)
+    soft = correct_trajectory(base, human, n_points=10, weights=EditWeights(hard_endpoint=False, lambda_e=1.0))
     np.testing.assert_array_equal(
         soft.segment, edit_segment(base, 30, human[0], n_points=10, hard_endpoint=False, lambda_e=1.0))
     assert not np.allclose(soft.segment[-1], human[0])
     with pytest.raises(TypeError):
-        correct_trajectory(base, human, lamda_s=2.0)  # misspelt weight is rejected, not swallowed
+        correct_trajectory(base, human, lambda_s=2.0)  # a weight outside EditWeights is rejected, not swallowed
+    with pytest.raises(TypeError):
+        EditWeights(lamda_s=2.0)  # misspelt weight is rejected, not swallowed
+
+
+def test_edit_weights_are_validated_and_default_to_the_papers():
+    assert PAPER_WEIGHTS == EditWeights(lambda_s=1.0, lambda_e=1000.0, lambda_q=(0.5, 0.5, 0.5), w_p=1.0, w_q=0.5)
+    assert EditWeights(lambda_q=[1, 2, 3]).lambda_q == (1.0, 2.0, 3.0)  # normalised to a tuple of floats
+    for bad, match in [
+        (dict(lambda_s=-1.0), "lambda_s"),
+        (dict(w_q=float("nan")), "w_q"),
+        (dict(lambda_q=(0.5, 0.5)), "3-tuple"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            EditWeights(**bad)
+
+
+def test_residual_samples_pass_the_alignment_weights_to_k_star_and_the_post_labels():
+    base, base_actions, human, human_actions = scenario()
+    paper = residual_samples(base, base_actions, human, human_actions, n_points=10)
+    assert paper.k_star == 30
+    # without the position term every pose is at distance 0 (no rotation in the scenario): k* is the first
+    blind = residual_samples(base, base_actions, human, human_actions, n_points=10, weights=EditWeights(w_p=0.0))
+    assert blind.k_star == 0
+    # a soft endpoint changes the transition labels (the edited segment), not the human ones
+    soft = residual_samples(
+        base, base_actions, human, human_actions, n_points=10, weights=EditWeights(hard_endpoint=False, lambda_e=1.0)
+    )
+    tr = paper.region == REGIONS.index("transition")
+    hu = paper.region == REGIONS.index("human")
+    assert not np.allclose(soft.residual[tr], paper.residual[tr])
+    np.testing.assert_array_equal(soft.residual[hu], paper.residual[hu])
 
 
 # ---------------------------------------------------------------------------------------------- samples

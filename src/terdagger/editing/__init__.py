@@ -9,11 +9,13 @@ from terdagger.editing.errors import EditingError
 from terdagger.editing.residual import apply_residual, pose_residual
 from terdagger.editing.samples import REGIONS, ResidualSamples, residual_samples
 from terdagger.editing.segment import edit_segment, segment_objective
-from terdagger.editing.trajectory import CorrectedTrajectory, correct_trajectory
+from terdagger.editing.trajectory import PAPER_WEIGHTS, CorrectedTrajectory, EditWeights, correct_trajectory
 
 __all__ = [
+    "PAPER_WEIGHTS",
     "REGIONS",
     "CorrectedTrajectory",
+    "EditWeights",
     "EditingError",
     "ResidualSamples",
     "apply_residual",

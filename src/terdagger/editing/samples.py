@@ -26,10 +26,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from terdagger.editing import _checks
-from terdagger.editing.distance import W_P, W_Q, _distance
+from terdagger.editing.distance import _distance
 from terdagger.editing.residual import _residual
-from terdagger.editing.segment import LAMBDA_E, LAMBDA_Q, LAMBDA_S, N_POINTS
-from terdagger.editing.trajectory import _correct, _frozen, validated_weights
+from terdagger.editing.segment import N_POINTS
+from terdagger.editing.trajectory import PAPER_WEIGHTS, EditWeights, _correct, _frozen
 
 REGIONS = ("pre", "transition", "human", "post")  # region code = index in this tuple
 PRE, TRANSITION, HUMAN, POST = range(4)
@@ -97,12 +97,7 @@ def residual_samples(
     n_points: int = N_POINTS,
     regions=REGIONS,
     *,
-    lambda_s: float = LAMBDA_S,
-    lambda_e: float = LAMBDA_E,
-    lambda_q=LAMBDA_Q,
-    hard_endpoint: bool = True,
-    w_p: float = W_P,
-    w_q: float = W_Q,
+    weights: EditWeights = PAPER_WEIGHTS,
     human_targets=None,
 ) -> ResidualSamples:
     """Build the residual-policy samples of one intervention.
@@ -115,8 +110,8 @@ def residual_samples(
             demonstration's state at step ``t`` (same receding-horizon scheme); the last row is unused.
         n_points: ``N`` >= 1.
         regions: which of ``("pre", "transition", "human", "post")`` to produce.
-        lambda_s, lambda_e, lambda_q, hard_endpoint: the segment edit (:func:`~terdagger.editing.edit_segment`).
-        w_p, w_q: weights of ``D``, used both for ``k*`` and for the post region's nearest human pose.
+        weights: the edit's weights (:class:`~terdagger.editing.EditWeights`; default the paper's); its
+            ``w_p, w_q`` weigh ``D`` both for ``k*`` and for the post region's nearest human pose.
         human_targets: ``(n_h, 7)`` commanded poses of the demonstration (row ``t`` sent at step ``t``), or
             None (the paper: the measured ``x^h``); see the module docstring.
 
@@ -131,12 +126,8 @@ def residual_samples(
         human_targets = _paired(human_poses, human_targets, "human_poses", "human_targets")[1]
         human_next, human_set = human_targets[:-1], human_targets
     codes = _region_codes(regions)
-    n_points, lambda_s, lambda_e, lambda_q, w_p, w_q = validated_weights(
-        n_points, lambda_s, lambda_e, lambda_q, w_p, w_q
-    )
-    k, s, seg, _ = _correct(
-        base_poses, human_poses, n_points, lambda_s, lambda_e, lambda_q, bool(hard_endpoint), w_p, w_q
-    )
+    n_points = _checks.count(n_points, "n_points", 1)
+    k, s, seg, _ = _correct(base_poses, human_poses, n_points, weights)
     n_b, n_h = base_poses.shape[0], human_poses.shape[0]
 
     parts = []  # (source, t (R,), region, state (R,7), base_action (R,7), residual (R,6))
@@ -153,7 +144,7 @@ def residual_samples(
         parts.append((SOURCE_HUMAN, t, HUMAN, human_poses[t], human_base_actions[t], res))
     if POST in codes:  # ΔA = Ã_{t+1} ⊖ Â_{t+1}, Ã the human pose nearest to Â_{t+1}
         t = np.arange(k, n_b)
-        d = _distance(base_actions[t][:, None, :], human_set[None, :, :], w_p, w_q)  # (R, n_h)
+        d = _distance(base_actions[t][:, None, :], human_set[None, :, :], weights.w_p, weights.w_q)  # (R, n_h)
         nearest = human_set[np.argmin(d, axis=1)]  # (R, 7)
         res = _residual(nearest, base_actions[t])
         parts.append((SOURCE_BASE, t, POST, base_poses[t], base_actions[t], res))

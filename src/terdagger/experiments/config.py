@@ -239,6 +239,11 @@ class ReproduceConfig:
             raise ValueError("the residual head is --ter-head (Table 1's; Tables 5 / 6 use the paper's), not --set")
         object.__setattr__(self, "overrides", nested)
 
+    def epochs_given(self, kind: str, init: bool) -> int | None:
+        """The ``--epochs`` given for a training of ``kind`` (``finetune`` when it starts from ``init``), or None
+        (then the profile's default, ``TrainDefaults.epochs_for``)."""
+        return self.epochs.get("finetune" if init else kind)
+
 
 @dataclass(frozen=True, kw_only=True)
 class ReproduceOptions:

@@ -379,7 +379,7 @@ class _Builder:
         params = {
             "profile": cfg.profile,
             "kind": kind,
-            "epochs": cfg.epochs.get("finetune" if init else kind),
+            "epochs": cfg.epochs_given(kind, bool(init)),
             "overrides": {} if init else {**cfg.overrides.get(kind, {}), **(overrides or {})},
             "seed": k,
             **(tuning or {}),
@@ -491,7 +491,7 @@ class _Builder:
 
         cfg, P = self.cfg, f"{task}/s0/tune/{method}"
         d = train_defaults(cfg.profile, kind)
-        epochs = cfg.epochs.get("finetune" if init else kind) or (d.finetune_epochs if init else d.epochs)
+        epochs = cfg.epochs_given(kind, bool(init)) or d.epochs_for(bool(init))
         cands = tuning.candidates(method, cfg.ter_head, epochs, d.checkpoint_every)
         every = tuning.checkpoint_every(epochs, d.checkpoint_every)
         runs = {}

@@ -127,7 +127,7 @@ def make_train_config(
     if overrides:
         pcfg = with_overrides(pcfg, overrides)
     if epochs is None:
-        epochs = defaults.finetune_epochs if init else defaults.epochs
+        epochs = defaults.epochs_for(bool(init))
     residual = isinstance(pcfg, ResidualConfig)
     return TrainConfig(
         policy=pcfg,

@@ -40,6 +40,10 @@ class TrainDefaults:
     checkpoint_every: int  # epochs
     items_per_epoch: int | None = None  # cap on an epoch's samples (None: the whole sampling plan)
 
+    def epochs_for(self, init: bool) -> int:
+        """The default training length: the fine-tuning epochs when starting from a checkpoint (``--init``)."""
+        return self.finetune_epochs if init else self.epochs
+
 
 def _check_profile(profile: str) -> None:
     if profile not in PROFILES:
