@@ -428,3 +428,40 @@ def test_paper_profile_runs_at_480x640(policy_type):
     assert out.shape == ((6,) if policy_type == "residual" else (100, 13 if policy_type == "base" else 7))
     n_params = sum(p.numel() for p in pol.model.parameters())
     assert n_params > (10e6 if policy_type == "residual" else 80e6)
+
+
+def test_random_shift_matches_an_edge_padded_crop_and_only_acts_in_training():
+    from terdagger.policies.backbones import ImageTokenizer, random_shift
+
+    x = torch.arange(2 * 3 * 6 * 8, dtype=torch.float32).reshape(2, 3, 6, 8)
+    assert random_shift(x, 0) is x
+    torch.manual_seed(3)
+    out = random_shift(x, 2)
+    torch.manual_seed(3)
+    offsets = torch.randint(0, 5, (2, 2)).tolist()  # the same draw: (dy, dx) per image
+    for i, (dy, dx) in enumerate(offsets):
+        ref = np.pad(x[i].numpy(), ((0, 0), (2, 2), (2, 2)), mode="edge")[:, dy : dy + 6, dx : dx + 8]
+        np.testing.assert_array_equal(out[i].numpy(), ref)
+    assert any(o != [2, 2] for o in offsets)  # (an offset other than the centre was drawn and checked)
+
+    tok = ImageTokenizer("small_cnn", (8, 8), 2, 16, (32, 32), shared=True, shift_px=4)
+    images = torch.randint(0, 256, (3, 2, 32, 32, 3), dtype=torch.uint8)
+    tok.eval()
+    with torch.no_grad():
+        a, b = tok(images)[0], tok(images)[0]
+        torch.testing.assert_close(a, b, rtol=0, atol=0)  # evaluation sees the images as they are
+        tok.train()
+        c = tok(images)[0]
+    assert not torch.allclose(a, c)
+
+
+def test_shift_px_is_validated_and_set_from_strings():
+    from terdagger.policies.config import with_overrides
+
+    with pytest.raises(PolicyConfigError, match="shift_px"):
+        BasePolicyConfig(shift_px=-1)
+    with pytest.raises(PolicyConfigError, match="shift_px"):
+        ResidualConfig(image_hw=(32, 32), shift_px=16)
+    assert with_overrides(BasePolicyConfig(), {"shift_px": "4"}).shift_px == 4
+    assert config_from_dict("base", {k: v for k, v in config_to_dict(BasePolicyConfig()).items() if k != "shift_px"})\
+        .shift_px == 0  # a checkpoint from before the option reads as no augmentation

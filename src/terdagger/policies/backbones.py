@@ -141,11 +141,24 @@ def images_to_float(images: torch.Tensor, image_hw: tuple[int, int]) -> torch.Te
     return x.reshape(b, k, 3, *image_hw)  # (B, K, 3, h, w)
 
 
+def random_shift(x: torch.Tensor, shift_px: int) -> torch.Tensor:
+    """Random-shift augmentation (DrQ, Kostrikov et al. 2020): each image of ``x`` ``(N, C, H, W)`` is padded by
+    ``shift_px`` pixels replicating its border, then cropped back to ``(H, W)`` at an offset drawn uniformly from
+    ``{0, .., 2 shift_px}^2``, independently per image (torch's global generator)."""
+    if shift_px <= 0:
+        return x
+    n, _, h, w = x.shape
+    padded = F.pad(x, (shift_px,) * 4, mode="replicate")  # (N, C, H + 2s, W + 2s)
+    off = torch.randint(0, 2 * shift_px + 1, (n, 2)).tolist()
+    return torch.stack([padded[i, :, dy : dy + h, dx : dx + w] for i, (dy, dx) in enumerate(off)])
+
+
 class ImageTokenizer(nn.Module):
     """Camera images -> feature tokens with positional embeddings.
 
     ``shared=True`` uses one backbone for every camera (the residual policy); otherwise one backbone
-    per camera (ACT). Each token gets a fixed 2-D sine embedding plus a learned camera embedding.
+    per camera (ACT). Each token gets a fixed 2-D sine embedding plus a learned camera embedding. In training
+    mode each image is first shifted at random by up to ``shift_px`` pixels (:func:`random_shift`).
     """
 
     pos_2d: torch.Tensor  # a buffer (registered in __init__)
@@ -158,9 +171,11 @@ class ImageTokenizer(nn.Module):
         d_model: int,
         image_hw: tuple[int, int],
         shared: bool,
+        shift_px: int = 0,
     ) -> None:
         super().__init__()
         self.image_hw = cast(tuple[int, int], tuple(image_hw))
+        self.shift_px = int(shift_px)
         self.n_cameras = n_cameras
         self.shared = shared
         n_nets = 1 if shared else n_cameras
@@ -187,6 +202,8 @@ class ImageTokenizer(nn.Module):
         b, k = x.shape[:2]
         if k != self.n_cameras:
             raise ValueError(f"expected {self.n_cameras} camera images, got {k}")
+        if self.training and self.shift_px:
+            x = random_shift(x.flatten(0, 1), self.shift_px).reshape(x.shape)
         if self.shared:
             feats = self.backbones[0](x.flatten(0, 1))  # (B*K, C, h, w)
             feats = self.proj(feats).flatten(2).transpose(1, 2)  # (B*K, h*w, D)

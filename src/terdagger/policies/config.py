@@ -69,6 +69,10 @@ def _check_common_vision(cfg: "ChunkPolicyConfig | ResidualConfig") -> None:
         isinstance(cfg.dropout, (int, float)) and 0.0 <= cfg.dropout < 1.0,
         f"dropout must be in [0, 1), got {cfg.dropout!r}",
     )
+    _check(
+        type(cfg.shift_px) is int and 0 <= cfg.shift_px < min(cfg.image_hw) // 2,
+        f"shift_px must be an int in [0, {min(cfg.image_hw) // 2}) pixels, got {cfg.shift_px!r}",
+    )
 
 
 @dataclass(frozen=True)
@@ -100,6 +104,7 @@ class ChunkPolicyConfig:
     latent_dim: int = 32
     dropout: float = 0.1
     kl_weight: float = 10.0  # beta of the CVAE loss, as in ACT
+    shift_px: int = 0  # training only: random-shift augmentation of every camera image [px] (0: none; backbones.py)
 
     def __post_init__(self) -> None:
         _check(
@@ -176,6 +181,7 @@ class ResidualConfig:
     dim_feedforward: int = 1024
     n_layers: int = 2
     dropout: float = 0.1
+    shift_px: int = 0  # training only: random-shift augmentation of every camera image [px] (0: none; backbones.py)
     # run-time bound on |dp| [m] (not in the paper, which bounds nothing): a safety limit, sized to reach the
     # socket from a base action centimetres off
     max_dp_m: float = 0.03

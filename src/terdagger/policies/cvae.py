@@ -65,7 +65,9 @@ class ChunkCVAE(nn.Module):
         self.latent_head = nn.Linear(d, 2 * c.latent_dim)
 
         # decoder p(A, [F] | z, x_t, [F_t], images)
-        self.images = ImageTokenizer(c.backbone, c.cnn_channels, len(c.cameras), d, c.image_hw, shared=False)
+        self.images = ImageTokenizer(
+            c.backbone, c.cnn_channels, len(c.cameras), d, c.image_hw, shared=False, shift_px=c.shift_px
+        )
         self.latent_proj = nn.Linear(c.latent_dim, d)
         self.pose_proj = nn.Linear(7, d)
         self.wrench_proj = nn.Linear(6, d) if c.wrench_input else None

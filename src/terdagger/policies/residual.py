@@ -117,7 +117,9 @@ class ResidualModel(nn.Module):
         c = config
         d = c.d_model
         self.normalizer = Normalizer()
-        self.images = ImageTokenizer(c.backbone, c.cnn_channels, len(c.cameras), d, c.image_hw, shared=True)
+        self.images = ImageTokenizer(
+            c.backbone, c.cnn_channels, len(c.cameras), d, c.image_hw, shared=True, shift_px=c.shift_px
+        )
         self.cls_token = nn.Parameter(torch.zeros(1, 1, d))
         self.pose_proj = nn.Linear(7, d)
         self.action_proj = nn.Linear(7, d)
