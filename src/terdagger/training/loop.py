@@ -51,7 +51,9 @@ from terdagger.training.datasets import ChunkDataset, EpisodeSource, ResidualDat
 log = logging.getLogger(__name__)
 
 # Fields that may differ between an --init checkpoint and the fine-tuning config (no weight shapes).
-NON_ARCHITECTURE_FIELDS = frozenset({"dropout", "kl_weight", "wrench_loss_weight", "shift_px", "max_dp_m", "max_dr_rad"})
+NON_ARCHITECTURE_FIELDS = frozenset(
+    {"dropout", "kl_weight", "wrench_loss_weight", "shift_px", "max_dp_m", "max_dr_rad"}
+)
 
 
 class RunDirError(ValueError):
