@@ -514,8 +514,9 @@ class FleetOptions:
     policy picks (fifo, score: highest detector score, cur: constraint / uncertainty / risk as Fleet-DAgger,
     random). Simulated humans correct as the DAgger round's (reaction delay, then at least min-intervention-s);
     with --no-sim-human the humans are people at the dashboard, who take over a robot and drive its target pose
-    from the keyboard or a gamepad. Corrections go into OUT/corrections.zarr as `terdagger dagger` writes them;
-    OUT/fleet.json holds the metrics in simulated time (idle fraction, human s per robot-hour, ROHE, ...).
+    from the keyboard, a gamepad or a SpaceMouse on the server (--spacemouse). Corrections go into
+    OUT/corrections.zarr as `terdagger dagger` writes them; OUT/fleet.json holds the metrics in simulated time
+    (idle fraction, human s per robot-hour, ROHE, ...).
 
         terdagger fleet --policy runs/usb_base/last.pt --robots 10 --humans 1 --sim-human
         terdagger fleet --policy runs/usb_base/last.pt --robots 4 --humans 1 --no-sim-human --token s3cret
@@ -568,6 +569,14 @@ class FleetOptions:
     """keep the dashboard up this long after the last episode [s]"""
     teleop_speed_m_s: float = 0.025
     """how fast a taken-over robot's target follows the person's goal [m/s]"""
+    spacemouse: bool = False
+    """a SpaceMouse on the server drives the goal of the robot most recently taken over at the dashboard (its
+    left button hands it back); needs --no-sim-human and the dashboard"""
+    spacemouse_speed_m_s: float = 0.025
+    """the SpaceMouse's goal speed at full deflection [m/s] (above --teleop-speed-m-s the goal runs ahead of the
+    target)"""
+    spacemouse_rot_speed_rad_s: float = 0.3
+    """the SpaceMouse's goal turn rate at full deflection [rad/s], as the real cell's teleoperation"""
     rohe_lambda: float = 0.01
     """ROHE's weight of one human action (one 20 ms step), as ifl_benchmark's"""
     seed: int = 0
@@ -588,6 +597,16 @@ class FleetOptions:
             raise ValueError(f"teleop_speed_m_s must be in (0, 0.3] m/s, got {self.teleop_speed_m_s}")
         if self.token is not None and len(self.token) < 4:
             raise ValueError("token must have at least 4 characters")
+        if not (math.isfinite(self.spacemouse_speed_m_s) and 0 < self.spacemouse_speed_m_s <= 0.3):
+            raise ValueError(f"spacemouse_speed_m_s must be in (0, 0.3] m/s, got {self.spacemouse_speed_m_s}")
+        if not (math.isfinite(self.spacemouse_rot_speed_rad_s) and 0 < self.spacemouse_rot_speed_rad_s <= 1.0):
+            raise ValueError(
+                f"spacemouse_rot_speed_rad_s must be in (0, 1] rad/s, got {self.spacemouse_rot_speed_rad_s}"
+            )
+        if self.spacemouse and (self.sim_human or not self.dashboard):
+            raise ValueError(
+                "spacemouse drives a robot taken over at the dashboard: it needs --no-sim-human and the dashboard"
+            )
 
 
 @dataclass(frozen=True, kw_only=True)

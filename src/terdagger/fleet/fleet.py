@@ -5,7 +5,8 @@ Per tick ``k`` (sim time ``k * dt``, dt = 20 ms):
      ``max(min_intervention_s, correction length)`` later); one whose intervention ended frees the cell, which
      starts its next episode;
   2. each free simulated human takes the request the allocation policy picks (``assigned``: the robot still holds);
-  3. every running cell takes one policy step (``CellStepper``), every taken-over cell one teleoperation step.
+  3. every running cell takes one policy step (``CellStepper``), every taken-over cell one teleoperation step
+     (the server's SpaceMouse, ``--spacemouse``, first moves the goal of the robot it drives: ``fleet.spacemouse``).
 Corrections that insert are appended to the round's corrections store as ``experiments.dagger.collect_corrections``
 writes them (one episode: the rollout up to the alarm, then the correction), and every rollout is logged beside it
 (``corrections.rollouts.jsonl``, read by ``experiments.dagger.rollout_stats``): a fleet run is a DAgger round.
@@ -21,7 +22,7 @@ import time
 from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -34,6 +35,9 @@ from terdagger.fleet.metrics import POLICY_DT_S, ROHE_LAMBDA, EpisodeRecord, Sta
 from terdagger.fleet.queue import HelpQueue, HelpRequest
 from terdagger.jsonl import append_jsonl
 from terdagger.policies import PolicyOutputError
+
+if TYPE_CHECKING:
+    from terdagger.fleet.spacemouse import SpaceMouseDrive, SpaceMouseTick
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +105,7 @@ class Human:
     start_tick: int = 0  # when the intervention starts (after the reaction delay)
     end_tick: int | None = None  # when it ends (known once the correction ran)
     assigned_tick: int = 0
+    takeover: int = 0  # the fleet's count of dashboard takeovers when this one took its robot over
     busy_s: float = 0.0
     correction: object = None
 
@@ -200,6 +205,7 @@ class Fleet:
         seed: int = 0,
         rohe_lambda: float = ROHE_LAMBDA,
         dt_s: float = POLICY_DT_S,
+        spacemouse: SpaceMouseDrive | None = None,
     ) -> None:
         if len(seeds) != len(cells):
             raise ValueError(f"{len(cells)} cells but seeds for {len(seeds)}")
@@ -216,6 +222,8 @@ class Fleet:
         self.reaction_delay_s, self.min_intervention_s = reaction_delay_s, min_intervention_s
         self.writer = writer
         self.stepper = stepper or CellStepper()
+        self.spacemouse = spacemouse
+        self._takeovers = 0
         self.rng = np.random.default_rng(seed)
         self.rohe_lambda = rohe_lambda
         self.queue = HelpQueue()
@@ -297,7 +305,10 @@ class Fleet:
     # -- one tick --------------------------------------------------------------------------------------------
     def step(self) -> None:
         """Advance the fleet by one tick (module docstring)."""
+        sm = self.spacemouse.read(self.dt_s) if self.spacemouse is not None else None  # never waits on the lock
         with self.lock:
+            if sm is not None:
+                self._spacemouse_step(sm)
             self._humans_events()
             self._allocate()
             self._humans_events()  # an intervention without reaction delay starts in the tick it was assigned
@@ -394,7 +405,8 @@ class Fleet:
             if robot in self.queue:
                 self.queue.pop(robot)
             cell.teleop_begin()
-            h.robot, h.assigned_tick = robot, self.tick
+            self._takeovers += 1
+            h.robot, h.assigned_tick, h.takeover = robot, self.tick, self._takeovers
             st.human = h.index
             self._set(robot, "helped")
             return h.index
@@ -425,6 +437,23 @@ class Fleet:
                 )
             cell.hand_back()
             self._set(robot, "running")
+
+    @property
+    def spacemouse_robot(self) -> int | None:
+        """The robot the SpaceMouse drives: the one most recently taken over of those a dashboard human holds
+        now (None: none is)."""
+        held = [h for h in self.humans if h.kind == "dashboard" and h.robot is not None]
+        return max(held, key=lambda h: h.takeover).robot if held else None
+
+    def _spacemouse_step(self, sm: SpaceMouseTick) -> None:
+        """The SpaceMouse's tick (``fleet.spacemouse``): jog the robot it drives, or hand it back."""
+        robot = self.spacemouse_robot
+        if robot is None:
+            return
+        if sm.hand_back:
+            self.hand_back(robot)
+        else:
+            self.jog(robot, sm.d_xyz_m, sm.d_rot_rad)
 
     def _teleop_step(self, cell: Cell) -> None:
         result = cell.teleop_step()
@@ -509,6 +538,7 @@ class Fleet:
                     "queue": queue,
                     "next": next_pick,
                     "humans": [{"human": h.index, "kind": h.kind, "robot": h.robot} for h in self.humans],
+                    "spacemouse": None if self.spacemouse is None else {"robot": self.spacemouse_robot},
                     "metrics": self.metrics(),
                     "corrections": len(self.writer) if self.writer is not None else 0,
                     "done": self.done,

@@ -108,9 +108,18 @@ def run_fleet(opts, stop: threading.Event | None = None, on_url=None) -> dict:
         raise UsageError(f"--out {out} is a file, not a folder")
     if (out / "fleet.json").exists() or (out / "corrections.zarr").exists():
         raise UsageError(f"--out {out} holds a fleet run already: choose a new folder")
+    from terdagger.fleet.spacemouse import open_spacemouse
+
     thresholds = _thresholds(opts)  # before anything is written
+    spacemouse = open_spacemouse(opts)  # likewise (None without --spacemouse)
     out.mkdir(parents=True, exist_ok=True)
-    fleet = build_fleet(opts, thresholds=thresholds)
+    try:
+        fleet = build_fleet(opts, thresholds=thresholds)
+    except BaseException:
+        if spacemouse is not None:
+            spacemouse.close()
+        raise
+    fleet.spacemouse = spacemouse
     fleet_meta = {
         "robots": opts.robots,
         "humans": opts.humans,
@@ -154,6 +163,8 @@ def run_fleet(opts, stop: threading.Event | None = None, on_url=None) -> dict:
         writer.close()
         if server is not None:
             server.stop()
+        if spacemouse is not None:
+            spacemouse.close()
     m = res["metrics"]
     print(
         f"fleet: {m['robots']} robots, {m['humans']} human(s), {m['policy']}: {m['episodes']} episodes, "

@@ -17,6 +17,26 @@ import numpy as np
 from terdagger.geometry import quat_exp, quat_mul, quat_normalize
 
 
+def twist_velocity(
+    command: np.ndarray, max_speed_m_s: float, max_rot_speed_rad_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The velocity ``v (3,)`` [m/s] and angular velocity ``w (3,)`` [rad/s] of the normalised twist ``command``
+    ``(6,)``: ``v = v_max u[:3]``, ``w = w_max u[3:]``, each norm limited (``u`` clipped to [-1, 1]; a non-finite
+    command is zero)."""
+    u = np.clip(np.asarray(command, dtype=np.float64).reshape(6), -1.0, 1.0)
+    if not np.all(np.isfinite(u)):
+        u = np.zeros(6)
+    v = max_speed_m_s * u[:3]
+    n = np.linalg.norm(v)
+    if n > max_speed_m_s:
+        v *= max_speed_m_s / n
+    w = max_rot_speed_rad_s * u[3:]
+    n = np.linalg.norm(w)
+    if n > max_rot_speed_rad_s:
+        w *= max_rot_speed_rad_s / n
+    return v, w
+
+
 class TeleopTarget:
     def __init__(
         self,
@@ -34,17 +54,7 @@ class TeleopTarget:
 
     def step(self, command: np.ndarray, dt_s: float, measured: np.ndarray | None = None) -> np.ndarray:
         """The next target pose ``(7,)`` after ``dt_s`` of ``command`` ``(6,)``; ``measured`` (7,) bounds the lead."""
-        u = np.clip(np.asarray(command, dtype=np.float64).reshape(6), -1.0, 1.0)
-        if not np.all(np.isfinite(u)):
-            u = np.zeros(6)
-        v = self.max_speed_m_s * u[:3]
-        n = np.linalg.norm(v)
-        if n > self.max_speed_m_s:
-            v *= self.max_speed_m_s / n
-        w = self.max_rot_speed_rad_s * u[3:]
-        n = np.linalg.norm(w)
-        if n > self.max_rot_speed_rad_s:
-            w *= self.max_rot_speed_rad_s / n
+        v, w = twist_velocity(command, self.max_speed_m_s, self.max_rot_speed_rad_s)
         p = self.pose[:3] + v * dt_s
         if measured is not None:
             lead = p - np.asarray(measured, dtype=np.float64)[:3]

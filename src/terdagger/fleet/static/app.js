@@ -76,6 +76,7 @@ function render(s) {
     el.dataset.state = r.state;
     el.dataset.updates = String(Number(el.dataset.updates || 0) + 1);
     el.classList.toggle("next", s.next === r.robot);
+    el.classList.toggle("spacemouse", !!s.spacemouse && s.spacemouse.robot === r.robot);
     el.querySelector(".state").textContent = r.state;
     el.querySelector(".info").textContent =
       `episode ${Math.min(r.episode + 1, r.episodes)}/${r.episodes} · seed ${r.seed} · step ${r.step} · ` +
@@ -85,6 +86,13 @@ function render(s) {
     sparkline(el.querySelector(".spark"), r.scores, r.threshold);
     el.querySelector(".takeover").disabled = !(r.state === "waiting" || r.state === "running");
     el.querySelector(".handback").disabled = !(r.state === "helped" && controlled === r.robot);
+  }
+  const sm = document.getElementById("spacemouse");
+  sm.hidden = !s.spacemouse;
+  if (s.spacemouse) {
+    sm.textContent = "A SpaceMouse on the server drives " +
+      (s.spacemouse.robot === null ? "the robot taken over last (none now)" : `robot ${s.spacemouse.robot}`) +
+      "; its left button hands it back.";
   }
   const q = document.getElementById("queue");
   q.innerHTML = "";
