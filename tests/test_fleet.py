@@ -282,3 +282,19 @@ def test_cli_user_errors_are_one_line(tmp_path, capsys):
     assert err.count("\n") == 0 and "robots must be an int >= 1" in err
     assert main(["fleet", "--policy", "x.pt", "--allocation", "priority"]) == 2
     assert "priority" in capsys.readouterr().err
+
+
+def test_actor_groups_split_robots_evenly():
+    from terdagger.fleet.remote import actor_groups
+
+    assert actor_groups(10, 4) == [[0, 1, 2, 3], [4, 5, 6], [7, 8, 9]]
+    assert actor_groups(3, 4) == [[0, 1, 2]]
+    assert actor_groups(2, 1) == [[0], [1]]
+    for robots in range(1, 30):
+        for per in range(1, 8):
+            groups = actor_groups(robots, per)
+            sizes = [len(g) for g in groups]
+            assert sum(groups, []) == list(range(robots)) and max(sizes) <= per and max(sizes) - min(sizes) <= 1
+            assert len(groups) == -(-robots // per)
+    with pytest.raises(ValueError, match="must be >= 1"):
+        actor_groups(0, 4)

@@ -216,3 +216,42 @@ def test_batched_fleet_matches_one_call_per_cell(tiny_base, tmp_path):
         assert ea["action"].shape == eb["action"].shape
         np.testing.assert_allclose(ea["action"], eb["action"], atol=1e-5)
         np.testing.assert_allclose(ea["ee_pose"], eb["ee_pose"], atol=1e-5)
+
+
+def test_ray_backend_matches_the_local_fleet(tiny_base, tmp_path):
+    """Two robots in two Ray actors (one cell each) store the corrections the local fleet stores, row for row, and
+    a killed actor is one ActorLostError line naming its robot."""
+    ray = pytest.importorskip("ray")
+    from terdagger.fleet.remote import ActorLostError, RemoteCell
+    from terdagger.fleet.run import build_fleet, run_fleet
+    from terdagger.options import FleetOptions
+
+    common = dict(policy=tiny_base, robots=2, humans=2, episodes=1, seed0=SEED0, detector="force", threshold=-1.0,
+                  dashboard=False, batch=False)
+    try:
+        run_fleet(FleetOptions(**common, out=tmp_path / "local"))
+        run_fleet(FleetOptions(**common, out=tmp_path / "ray", backend="ray", cells_per_actor=1))
+        a, b = (EpisodeStore.open(tmp_path / d / "corrections.zarr") for d in ("local", "ray"))
+        assert len(a) == len(b) == 2
+        by_robot = lambda s: {s.episode_meta(i)["robot"]: i for i in range(len(s))}  # noqa: E731
+        for robot in (0, 1):
+            ea, eb = a.get_episode(by_robot(a)[robot]), b.get_episode(by_robot(b)[robot])
+            assert set(ea) == set(eb)
+            for k in ea:
+                np.testing.assert_array_equal(ea[k], eb[k], err_msg=f"robot {robot}: {k}")
+        ma, mb = (json.loads((tmp_path / d / "fleet.json").read_text())["metrics"] for d in ("local", "ray"))
+        for m in (ma, mb):
+            del m["wall_s"], m["slowdown"]
+        assert ma == mb
+
+        fleet = build_fleet(FleetOptions(**common, out=tmp_path / "lost", backend="ray", cells_per_actor=1))
+        try:
+            assert all(isinstance(c, RemoteCell) for c in fleet.cells)
+            ray.kill(fleet.stepper.actors[1])
+            with pytest.raises(ActorLostError, match=r"^robot 1: their Ray actor was lost"):
+                for _ in range(50):
+                    fleet.step()
+        finally:
+            fleet.close()
+    finally:
+        ray.shutdown()

@@ -4,7 +4,8 @@ A user error is a wrong option or input (a missing checkpoint or store, a bad va
 checkpoint of another policy type), never a bug: an internal error keeps its traceback. The command catches the
 classes of :func:`user_errors`, each a ``ValueError`` raised by the package for what its caller passed (plus
 ``FileNotFoundError``: a path that does not exist; and a real robot that cannot be reached, was lost or stopped on
-a fault nothing recovered from: the robot's state, not the program's), and nothing broader.
+a fault nothing recovered from, or a fleet's Ray actor that was lost: the machines' state, not the program's), and
+nothing broader.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ USER_ERROR_CLASSES = (
     ("terdagger.training.loop", "RunDirError"),  # a run directory that holds a run without --resume, ...
     ("terdagger.robots.franka", "RobotConnectionError"),  # a robot unreachable or lost (outside a cell session)
     ("terdagger.robots.franka", "RobotFaultError"),  # a robot stopped on a fault that nothing recovered from
+    ("terdagger.fleet.remote", "ActorLostError"),  # a fleet's Ray actor died or failed to start (--backend ray)
 )
 
 

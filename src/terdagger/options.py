@@ -585,9 +585,15 @@ class FleetOptions:
     """torch CPU threads (0: torch's choice)"""
     batch: bool = True
     """step the running cells' policies in one batched call per tick (--no-batch: one call per cell)"""
+    backend: Backend = "process"
+    """process: every cell in this process; ray: groups of cells in Ray actors, on the cluster in RAY_ADDRESS or a
+    local one (the queue, the humans, the dashboard and the corrections store stay here)"""
+    cells_per_actor: int = 4
+    """--backend ray: at most this many cells per actor (the robots are split into ceil(robots / cells-per-actor)
+    actors of near-equal size, each stepping its cells in lock-step with one batched policy call; 1 CPU each)"""
 
     def __post_init__(self) -> None:
-        check_at_least(self, 1, "robots", "humans", "episodes", "max_steps")
+        check_at_least(self, 1, "robots", "humans", "episodes", "max_steps", "cells_per_actor")
         check_at_least(self, 0, "port", "threads")
         for name in ("reaction_delay_s", "min_intervention_s", "linger_s", "rohe_lambda"):
             v = getattr(self, name)

@@ -72,7 +72,9 @@ def file_fingerprint(path: str | Path) -> tuple[str, int, int]:
     return str(path), st.st_size, st.st_mtime_ns
 
 
-def _ray_map(fn: Callable, jobs: list, workers: int) -> Iterator:
+def ray_init(num_cpus: int):
+    """Ray, connected (once per process): to the cluster in ``RAY_ADDRESS`` if set, else to a local instance with
+    ``num_cpus`` CPUs; a connection made before (``ray.init`` by the caller) is kept. Returns the ``ray`` module."""
     try:
         import ray
     except ImportError as exc:  # pragma: no cover - depends on the install
@@ -82,7 +84,12 @@ def _ray_map(fn: Callable, jobs: list, workers: int) -> Iterator:
         if address:
             ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
         else:
-            ray.init(num_cpus=max(1, workers), ignore_reinit_error=True, log_to_driver=False, include_dashboard=False)
+            ray.init(num_cpus=max(1, num_cpus), ignore_reinit_error=True, log_to_driver=False, include_dashboard=False)
+    return ray
+
+
+def _ray_map(fn: Callable, jobs: list, workers: int) -> Iterator:
+    ray = ray_init(workers)
     remote = ray.remote(num_cpus=1)(fn)
     refs = [remote.remote(j) for j in jobs]
     for ref in refs:

@@ -211,3 +211,12 @@ class Cell:
     def thumbnail(self) -> np.ndarray | None:
         """The latest front camera image ``(H, W, 3)`` uint8."""
         return self.obs.get("front")
+
+    def tcp_pose(self) -> np.ndarray:
+        """The robot's tool pose now ``(7,)`` ``[x, y, z, qw, qx, qy, qz]`` [m] in the base frame."""
+        return self.env.robot.tcp_pose()
+
+    @property
+    def image_hw(self) -> tuple[int, int]:
+        """The cameras' image size ``(H, W)``."""
+        return tuple(self.env.image_hw)

@@ -5,8 +5,9 @@ Per tick ``k`` (sim time ``k * dt``, dt = 20 ms):
      ``max(min_intervention_s, correction length)`` later); one whose intervention ended frees the cell, which
      starts its next episode;
   2. each free simulated human takes the request the allocation policy picks (``assigned``: the robot still holds);
-  3. every running cell takes one policy step (``CellStepper``), every taken-over cell one teleoperation step
-     (the server's SpaceMouse, ``--spacemouse``, first moves the goal of the robot it drives: ``fleet.spacemouse``).
+  3. every running cell takes one policy step (``CellStepper.advance``: here, or in Ray actors with
+     ``fleet.remote``), every taken-over cell one teleoperation step (the server's SpaceMouse, ``--spacemouse``,
+     first moves the goal of the robot it drives: ``fleet.spacemouse``).
 Corrections that insert are appended to the round's corrections store as ``experiments.dagger.collect_corrections``
 writes them (one episode: the rollout up to the alarm, then the correction), and every rollout is logged beside it
 (``corrections.rollouts.jsonl``, read by ``experiments.dagger.rollout_stats``): a fleet run is a DAgger round.
@@ -43,9 +44,12 @@ log = logging.getLogger(__name__)
 
 
 class CellStepper:
-    """Steps the running cells' policies: ``actions(cells) -> [ResidualStep | PolicyOutputError]``, one per cell.
+    """Steps the running cells: ``advance(cells) -> [result]``, one per cell, each what ``Cell.apply`` returns
+    (None, ``"alarm"`` or the episode's termination). ``actions(cells) -> [ResidualStep | PolicyOutputError]``
+    is the policy's part of it.
 
-    This one asks each cell's runner in turn (today's runners, batch 1); a batched runner can replace it."""
+    This one asks each cell's runner in turn (today's runners, batch 1); a batched runner can replace it, and
+    ``fleet.remote.RemoteStepper`` steps cells that live in Ray actors."""
 
     def actions(self, cells: list[Cell]) -> list:
         out = []
@@ -55,6 +59,17 @@ class CellStepper:
             except PolicyOutputError as exc:
                 out.append(exc)
         return out
+
+    def advance(self, cells: list[Cell]) -> list[str | None]:
+        """One policy step of every cell in ``cells``: the policy's actions, then each cell scores, records and
+        executes its own (``Cell.apply``; ``Cell.policy_fault`` for a policy that gave no usable action)."""
+        return [
+            cell.policy_fault(step) if isinstance(step, PolicyOutputError) else cell.apply(step)
+            for cell, step in zip(cells, self.actions(cells))
+        ]
+
+    def close(self) -> None:
+        """Release what the stepper holds (nothing here; ``RemoteStepper``: its actors)."""
 
 
 class BatchedCellStepper(CellStepper):
@@ -67,14 +82,16 @@ class BatchedCellStepper(CellStepper):
 
         template = cells[0].runner
         self.batched = BatchedRunner.from_runner(template, len(cells))
+        self.slot = {cell.index: k for k, cell in enumerate(cells)}  # robot index -> its slot of the batch
         for cell in cells:
-            cell.runner = _BatchSlot(self.batched, cell.index, template)
+            cell.runner = _BatchSlot(self.batched, self.slot[cell.index], template)
 
     def actions(self, cells: list[Cell]) -> list:
         if not cells:
             return []
-        out = self.batched.step({c.index: c.obs for c in cells})
-        return [out.steps[c.index] if c.index in out.steps else out.faults[c.index] for c in cells]
+        out = self.batched.step({self.slot[c.index]: c.obs for c in cells})
+        slots = [self.slot[c.index] for c in cells]
+        return [out.steps[k] if k in out.steps else out.faults[k] for k in slots]
 
 
 class _BatchSlot:
@@ -157,10 +174,11 @@ class CorrectionsWriter:
     def add(self, cell: Cell, correction, base, n_exec: int, human: str) -> None:
         from terdagger.experiments.dagger import correction_episode
 
-        n_b = len(cell.rows["action"])  # the rollout's rows: up to the alarm step (or the takeover), inclusive
+        arrays = cell.arrays()
+        n_b = len(arrays["action"])  # the rollout's rows: up to the alarm step (or the takeover), inclusive
         alarm = cell.alarm
         assert alarm is not None  # (a correction follows an alarm or a takeover, and both hold the robot)
-        rows, ep_meta = correction_episode(cell.arrays(), n_b, correction, base, n_exec)
+        rows, ep_meta = correction_episode(arrays, n_b, correction, base, n_exec)
         with self.lock:
             self.store.add_episode(
                 rows,
@@ -187,7 +205,8 @@ class CorrectionsWriter:
 
 
 class Fleet:
-    """The fleet's loop (module docstring). ``seeds[i]``: robot i's episode seeds, run in order."""
+    """The fleet's loop (module docstring). ``seeds[i]``: robot i's episode seeds, run in order. ``cells``: each a
+    ``Cell``, or a ``fleet.remote.RemoteCell`` (the same interface, forwarded to a Ray actor)."""
 
     def __init__(
         self,
@@ -313,17 +332,17 @@ class Fleet:
             self._allocate()
             self._humans_events()  # an intervention without reaction delay starts in the tick it was assigned
             running = [c for c in self.cells if self.status[c.index].state == "running"]
-            for cell, step in zip(running, self.stepper.actions(running)):
-                self._apply(cell, step)
+            for cell, result in zip(running, self.stepper.advance(running)):
+                self._after_step(cell, result)
             for cell in self.cells:
                 if self.status[cell.index].state == "helped" and cell.teleop is not None:
                     self._teleop_step(cell)
             self.tick += 1
             self.wall_s = time.perf_counter() - self.wall0
 
-    def _apply(self, cell: Cell, step) -> None:
+    def _after_step(self, cell: Cell, result: str | None) -> None:
+        """The fleet's part of a cell's policy step (``result`` as ``Cell.apply``'s): its score, its help request."""
         i = cell.index
-        result = cell.policy_fault(step) if isinstance(step, PolicyOutputError) else cell.apply(step)
         if not math.isnan(cell.last_score):
             self.status[i].scores.append(cell.last_score)
         if result is None:
@@ -484,6 +503,14 @@ class Fleet:
             )
             return finite_json(m)
 
+    def close(self) -> None:
+        """Release the cells' processes (Ray actors with ``--backend ray``; nothing for cells in this process) and
+        the server's SpaceMouse (``--spacemouse``)."""
+        self.stepper.close()
+        if self.spacemouse is not None:
+            self.spacemouse.close()
+            self.spacemouse = None
+
     def run(self, realtime: bool = False, stop: threading.Event | None = None, max_ticks: int | None = None) -> dict:
         """Tick until every robot is done (or ``stop`` is set, or ``max_ticks``); ``realtime``: never run ahead of
         the wall clock (for people at the dashboard). Returns :meth:`metrics`."""
@@ -518,7 +545,7 @@ class Fleet:
                         "threshold": float(cell.detector.threshold),
                         "scores": [float(s) for s in st.scores],
                         "last_outcome": st.last_outcome,
-                        "tcp_pose": [float(v) for v in cell.env.robot.tcp_pose()],
+                        "tcp_pose": [float(v) for v in cell.tcp_pose()],
                         "goal_pose": [float(v) for v in tp.goal] if tp is not None else None,
                     }
                 )

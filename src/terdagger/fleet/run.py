@@ -12,7 +12,7 @@ import secrets
 import signal
 import sys
 import threading
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from terdagger.errors import UsageError
@@ -34,47 +34,115 @@ def _thresholds(opts) -> dict[str, float]:
     return resolve_thresholds(opts.policy, opts.task, opts.detector, opts.threshold)
 
 
+@dataclass(frozen=True)
+class CellSpec:
+    """What builds a fleet's cells, picklable (paths and settings, no live objects): a Ray actor builds its
+    cells from it (``fleet.remote``), as :func:`build_fleet` builds them here."""
+
+    task: str
+    policy: str
+    residual: tuple[str, ...]
+    detector: str
+    thresholds: dict[str, float]
+    max_steps: int | None
+    teleop_speed_m_s: float
+    batch: bool
+    threads: int
+
+    @classmethod
+    def of(cls, opts, thresholds: dict[str, float]) -> "CellSpec":
+        """The spec of ``opts`` (a ``terdagger.options.FleetOptions``) with the detector's ``thresholds``."""
+        return cls(
+            task=opts.task,
+            policy=str(opts.policy),
+            residual=tuple(str(p) for p in opts.residual),
+            detector=opts.detector,
+            thresholds=dict(thresholds),
+            max_steps=opts.max_steps,
+            teleop_speed_m_s=opts.teleop_speed_m_s,
+            batch=opts.batch,
+            threads=opts.threads,
+        )
+
+
+def load_policies(spec: CellSpec):
+    """``(base, residual)``: the base policy (checked to be a chunk policy) and the residual(s) or None."""
+    from terdagger.policies import load_policy, load_residual
+
+    base = load_policy(spec.policy, "cpu", expect_type=None)
+    if not hasattr(base.config, "chunk_size"):
+        raise UsageError(f"--policy {spec.policy} is a {base.type!r} policy, not a base (chunk) policy")
+    residual = load_residual(list(spec.residual)) if spec.residual else None
+    return base, residual
+
+
+def n_exec_of(base) -> int:
+    """The base policy's receding horizon in the fleet: half its chunk (``experiments.evaluate.make_runner``'s
+    default, the paper's 50 of 100)."""
+    return max(1, base.chunk_size // 2)
+
+
+def make_cells(spec: CellSpec, indices, base=None, residual=None):
+    """``(cells, stepper)``: the cells of robots ``indices`` (each its own environment, runner and detector) and
+    the ``CellStepper`` that steps them (one batched policy call per tick unless ``spec.batch`` is False).
+    ``base`` / ``residual``: the loaded policies (None: load them from ``spec``)."""
+    from terdagger.detect import detector_from_thresholds
+    from terdagger.fleet.cell import Cell
+    from terdagger.fleet.fleet import BatchedCellStepper, CellStepper
+    from terdagger.policies import BasePolicyRunner, ResidualRunner
+    from terdagger.sim import InsertionEnv
+
+    if base is None:
+        base, residual = load_policies(spec)
+    n_exec = n_exec_of(base)
+    h, w = base.config.image_hw
+    cells = []
+    for i in indices:
+        runner = ResidualRunner(BasePolicyRunner(base, n_exec=n_exec), residual)
+        env = InsertionEnv(spec.task, image_hw=(h, w))
+        detector = detector_from_thresholds(spec.detector, spec.thresholds)
+        cells.append(Cell(i, env, runner, detector, max_steps=spec.max_steps, teleop_speed_m_s=spec.teleop_speed_m_s))
+    stepper = BatchedCellStepper(cells) if spec.batch and cells else CellStepper()
+    return cells, stepper
+
+
 def build_fleet(opts, writer=None, thresholds: dict[str, float] | None = None):
-    """The :class:`~terdagger.fleet.Fleet` of ``opts`` (a ``terdagger.options.FleetOptions``).
+    """The :class:`~terdagger.fleet.Fleet` of ``opts`` (a ``terdagger.options.FleetOptions``): its cells in this
+    process, or with ``opts.backend == "ray"`` in Ray actors of ``opts.cells_per_actor`` cells (``fleet.remote``).
 
     ``thresholds``: the detector's thresholds by member, as ``detection.resolve_thresholds`` gives them for
     ``opts`` (None: resolve them here; :func:`run_fleet` passes the ones it has resolved and recorded)."""
-    from terdagger.detect import detector_from_thresholds
     from terdagger.fleet.allocation import make_allocation
-    from terdagger.fleet.cell import Cell
-    from terdagger.fleet.fleet import BatchedCellStepper, CellStepper, Fleet
-    from terdagger.policies import BasePolicyRunner, ResidualRunner, load_policy, load_residual
-    from terdagger.sim import InsertionEnv
+    from terdagger.fleet.fleet import Fleet
 
     if thresholds is None:
         thresholds = _thresholds(opts)
-    base = load_policy(opts.policy, "cpu", expect_type=None)
-    if not hasattr(base.config, "chunk_size"):
-        raise UsageError(f"--policy {opts.policy} is a {base.type!r} policy, not a base (chunk) policy")
-    residual = load_residual([str(p) for p in opts.residual]) if opts.residual else None
-    n_exec = max(1, base.chunk_size // 2)
-    h, w = base.config.image_hw
-    cells = []
-    for i in range(opts.robots):
-        runner = ResidualRunner(BasePolicyRunner(base, n_exec=n_exec), residual)
-        env = InsertionEnv(opts.task, image_hw=(h, w))
-        detector = detector_from_thresholds(opts.detector, thresholds)
-        cells.append(Cell(i, env, runner, detector, max_steps=opts.max_steps, teleop_speed_m_s=opts.teleop_speed_m_s))
+    spec = CellSpec.of(opts, thresholds)
+    base, residual = load_policies(spec)  # here too with ray: checked once, and the corrections writer's base
+    if opts.backend == "ray":
+        from terdagger.fleet.remote import remote_cells
+
+        cells, stepper = remote_cells(spec, opts.robots, opts.cells_per_actor, base)
+    else:
+        cells, stepper = make_cells(spec, range(opts.robots), base, residual)
     sim = opts.humans if opts.sim_human else 0
-    stepper = BatchedCellStepper(cells) if opts.batch else CellStepper()
-    return Fleet(
-        cells,
-        episode_seeds(opts.seed0, opts.robots, opts.episodes),
-        make_allocation(opts.allocation),
-        sim_humans=sim,
-        dashboard_humans=opts.humans - sim,
-        reaction_delay_s=opts.reaction_delay_s,
-        min_intervention_s=opts.min_intervention_s,
-        writer=writer,
-        stepper=stepper,
-        seed=opts.seed,
-        rohe_lambda=opts.rohe_lambda,
-    )
+    try:
+        return Fleet(
+            cells,
+            episode_seeds(opts.seed0, opts.robots, opts.episodes),
+            make_allocation(opts.allocation),
+            sim_humans=sim,
+            dashboard_humans=opts.humans - sim,
+            reaction_delay_s=opts.reaction_delay_s,
+            min_intervention_s=opts.min_intervention_s,
+            writer=writer,
+            stepper=stepper,
+            seed=opts.seed,
+            rohe_lambda=opts.rohe_lambda,
+        )
+    except BaseException:
+        stepper.close()
+        raise
 
 
 def write_json(path: Path, obj) -> None:
@@ -131,10 +199,14 @@ def run_fleet(opts, stop: threading.Event | None = None, on_url=None) -> dict:
         "detector": opts.detector,
     }
     residual = [str(p) for p in opts.residual]
-    hw = fleet.cells[0].env.image_hw
-    writer = CorrectionsWriter(
-        out / "corrections.zarr", opts.task, str(opts.policy), residual, HumanModel(), hw, fleet_meta
-    )
+    hw = fleet.cells[0].image_hw
+    try:
+        writer = CorrectionsWriter(
+            out / "corrections.zarr", opts.task, str(opts.policy), residual, HumanModel(), hw, fleet_meta
+        )
+    except BaseException:
+        fleet.close()
+        raise
     fleet.writer = writer
     server = None
     stop = stop or threading.Event()
@@ -163,8 +235,7 @@ def run_fleet(opts, stop: threading.Event | None = None, on_url=None) -> dict:
         writer.close()
         if server is not None:
             server.stop()
-        if spacemouse is not None:
-            spacemouse.close()
+        fleet.close()  # its Ray actors (--backend ray) and its SpaceMouse
     m = res["metrics"]
     print(
         f"fleet: {m['robots']} robots, {m['humans']} human(s), {m['policy']}: {m['episodes']} episodes, "
