@@ -10,8 +10,8 @@ the residual reads a synthetic residual store. Measured in this process, interle
 
 * ``compute``: forward + backward + optimiser on one batch already in memory (the pure compute step);
 * ``before``: the loop's step with the old data path (one item at a time, each camera read per item, no
-  prefetch) — the current code before this change; ``after``: batched reads + the prefetching thread
-  (``terdagger.training.loop.prefetch``), what ``train`` now does;
+  prefetch); ``batched``: batched reads, no prefetch; ``after``: batched reads + the prefetching thread
+  (``terdagger.training.loop.prefetch``);
 * ``parts``: data (the old loader's wait per batch), forward, backward, optimiser medians;
 * ``channels_last``: the compute step with the model's weights in channels_last, as a ratio to ``compute``;
 * ``two_procs``: two processes running the compute step at once with 1 and 2 threads each, against one alone.
@@ -119,7 +119,7 @@ def measure(kind: str, store: str | None, steps: int, reps: int, threads: int) -
         ds, model, opt, plan, store = _setup(kind, store, tmp, threads)
         fixed = next(iter(_loader(ds, plan, True)))
         _step(model, opt, fixed)  # warm-up
-        res = {"compute": [], "before": [], "after": [], "channels_last": []}
+        res: dict[str, list[float]] = {"compute": [], "before": [], "batched": [], "after": [], "channels_last": []}
         parts = {"data": [], "forward": [], "backward": [], "optimiser": []}
         off = 8
         for _ in range(reps):  # interleaved, so load changes hit every variant alike
@@ -127,6 +127,9 @@ def measure(kind: str, store: str | None, steps: int, reps: int, threads: int) -
             chunk = plan[off : off + 8 * (steps + 2)]
             off += 8 * (steps + 2)
             res["before"].append(_loop_s(model, opt, _loader(ds, chunk, False), steps, parts))
+            chunk = plan[off : off + 8 * (steps + 2)]
+            off += 8 * (steps + 2)
+            res["batched"].append(_loop_s(model, opt, _loader(ds, chunk, True), steps))
             chunk = plan[off : off + 8 * (steps + 2)]
             off += 8 * (steps + 2)
             gen = prefetch(_loader(ds, chunk, True))
@@ -142,6 +145,7 @@ def measure(kind: str, store: str | None, steps: int, reps: int, threads: int) -
         "parts_s": {k: statistics.median(v) for k, v in parts.items()},
         "step_ratio_vs_compute": med["after"] / med["compute"],
         "step_ratio_vs_compute_before": med["before"] / med["compute"],
+        "step_ratio_vs_compute_batched": med["batched"] / med["compute"],
         "channels_last_ratio_vs_compute": med["channels_last"] / med["compute"],
     }
 
