@@ -417,3 +417,44 @@ def test_collect_lossless_then_store_convert_end_to_end(tmp_path: Path, capsys) 
     assert main(["store", "convert", str(out), "--out", str(out), "--codec", "lossless", "--overwrite"]) == 0
     with EpisodeStore.open(out) as s:
         assert s.image_codec == ImageCodec("lossless") and np.array_equal(s.get_episode(0)["front"], got["front"])
+
+
+# ---------------------------------------------------------------------------- the fast frame reader
+@pytest.mark.parametrize("codec", ["lossless", "jpeg", "webp"])
+def test_the_frame_reader_reads_what_zarr_reads_and_follows_rewritten_shards(tmp_path: Path, codec: str) -> None:
+    """``FrameReader`` (the training sampler's path for lossy frames) gives zarr's frames, across shards and in a
+    shard that an append rewrote after the reader had cached its index; a lossless array is left to zarr."""
+    from terdagger.data.frame_reader import FrameReader
+
+    store, _ = make_store(tmp_path / "s.zarr", codec, lengths=(40,))  # shard 0 holds frames 0-39 of 64
+    z = store.array("front").zarr
+    reader = FrameReader.of(z)
+    if codec == "lossless":
+        assert reader is None
+        store.close()
+        return
+    assert reader is not None and reader.frames_per_shard == FRAMES_PER_SHARD
+    np.testing.assert_array_equal(reader.read([39, 0, 5]), z[:40][[39, 0, 5]])
+    store.add_episode(episode(100, seed=1))  # rewrites shard 0 (frames 40-63) and writes shards 1 and 2
+    z = store.array("front").zarr
+    full = np.asarray(z[:140])
+    rows = np.array([63, 40, 0, 64, 139, 100, 39])
+    np.testing.assert_array_equal(reader.read(rows), full[rows])
+    np.testing.assert_array_equal(store.array("front")[rows], full[rows])
+    store.close()
+
+
+def test_a_damaged_shard_index_is_one_store_error_line(tmp_path: Path) -> None:
+    from terdagger.data.frame_reader import FrameReader
+
+    store, _ = make_store(tmp_path / "s.zarr", "jpeg", lengths=(40,))
+    reader = FrameReader.of(store.array("front").zarr)
+    assert reader is not None
+    shard = reader.shard_dir / "0" / "0" / "0" / "0"
+    raw = bytearray(shard.read_bytes())
+    raw[-10] ^= 0xFF  # a byte of the index
+    shard.write_bytes(bytes(raw))
+    with pytest.raises(StoreError, match=r"shard's index fails its checksum") as err:
+        reader.read([3])
+    assert "\n" not in str(err.value)
+    store.close()

@@ -132,6 +132,25 @@ def decode_frame(data: bytes | memoryview) -> np.ndarray:
         return np.asarray(im.convert("RGB") if im.mode != "RGB" else im)
 
 
+def decode_chunk(raw: bytes, shape: tuple[int, ...]) -> np.ndarray:
+    """One :class:`FrameCodec` chunk (a header of the frame count and byte lengths, then the images) -> ``shape``
+    ``(n, H, W, 3)`` uint8; a chunk of another count or frame size is a ``ValueError``."""
+    (n,) = _HEADER.unpack_from(raw)
+    if n != shape[0]:
+        raise ValueError(f"{ZARR_CODEC_NAME}: chunk holds {n} frames, expected {shape[0]}")
+    lengths = np.frombuffer(raw, dtype="<u4", count=n, offset=_HEADER.size)
+    out = np.empty(shape, dtype=np.uint8)
+    pos = _HEADER.size + 4 * n
+    view = memoryview(raw)
+    for i, length in enumerate(lengths.tolist()):
+        img = decode_frame(view[pos : pos + length])
+        if img.shape != shape[1:]:
+            raise ValueError(f"{ZARR_CODEC_NAME}: frame {i} is {img.shape}, expected {shape[1:]}")
+        out[i] = img
+        pos += length
+    return out
+
+
 @dataclass(frozen=True)
 class FrameCodec(ArrayBytesCodec):
     """zarr v3 codec: a chunk ``(n, H, W, 3)`` uint8 as ``n`` images (a header of byte lengths, then the images)."""
@@ -169,21 +188,7 @@ class FrameCodec(ArrayBytesCodec):
         return chunk_spec.prototype.buffer.from_bytes(header + b"".join(blobs))
 
     def _decode_sync(self, chunk_bytes: Buffer, chunk_spec: ArraySpec) -> NDBuffer:
-        raw = chunk_bytes.to_bytes()
-        (n,) = _HEADER.unpack_from(raw)
-        shape = tuple(chunk_spec.shape)
-        if n != shape[0]:
-            raise ValueError(f"{ZARR_CODEC_NAME}: chunk holds {n} frames, expected {shape[0]}")
-        lengths = np.frombuffer(raw, dtype="<u4", count=n, offset=_HEADER.size)
-        out = np.empty(shape, dtype=np.uint8)
-        pos = _HEADER.size + 4 * n
-        view = memoryview(raw)
-        for i, length in enumerate(lengths.tolist()):
-            img = decode_frame(view[pos : pos + length])
-            if img.shape != shape[1:]:
-                raise ValueError(f"{ZARR_CODEC_NAME}: frame {i} is {img.shape}, expected {shape[1:]}")
-            out[i] = img
-            pos += length
+        out = decode_chunk(chunk_bytes.to_bytes(), tuple(chunk_spec.shape))
         return chunk_spec.prototype.nd_buffer.from_numpy_array(out)
 
     async def _encode_single(self, chunk_array: NDBuffer, chunk_spec: ArraySpec) -> Buffer | None:
@@ -207,6 +212,7 @@ __all__ = [
     "FrameCodec",
     "ImageCodec",
     "ImageCodecType",
+    "decode_chunk",
     "decode_frame",
     "encode_frame",
 ]

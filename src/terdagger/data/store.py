@@ -63,6 +63,7 @@ from ._fs import (
     remove_temporaries,
     write_json_atomic,
 )
+from .frame_reader import FrameReader
 from .image_codec import FRAMES_PER_SHARD, LOSSLESS, FrameCodec, ImageCodec
 from .schema import (
     READABLE_SCHEMA_VERSIONS,
@@ -137,6 +138,8 @@ class StepArray:
         self._rows = rows  # (N,) int64 rows of `base` (derived image keys only)
         self._n = n_steps
         self.key = key
+        # random frames of a lossy image array, read past zarr's per-chunk overhead (None: zarr reads them)
+        self._frames = FrameReader.of(z) if z is not None else None
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -188,7 +191,10 @@ class StepArray:
             return np.empty((0, *z.shape[1:]), dtype=self.dtype)[(slice(None), *rest)]
         order = np.argsort(sel, kind="stable")  # read sorted, unique rows, then scatter back
         uniq, inverse = np.unique(sel[order], return_inverse=True)
-        rows = np.asarray(z.oindex[(uniq, *[slice(None)] * (z.ndim - 1))])
+        if self._frames is not None:
+            rows = self._frames.read(uniq)
+        else:
+            rows = np.asarray(z.oindex[(uniq, *[slice(None)] * (z.ndim - 1))])
         out = np.empty_like(rows, shape=(sel.size, *rows.shape[1:]))
         out[order] = rows[inverse]
         return out[(slice(None), *rest)]
