@@ -455,3 +455,21 @@ def test_train_or_resume_trains_skips_a_finished_run_and_continues_a_shorter_one
     train_or_resume("cpu", "act", [data["chunk"]], out, epochs=2, overrides=None, progress=False)
     rows = list(csv.DictReader((out / "metrics.csv").open()))
     assert [int(r["epoch"]) for r in rows] == [1, 2]
+
+
+def test_validation_runs_at_the_first_epoch_every_val_every_at_checkpoints_and_at_the_end(data, tmp_path):
+    """Validation does not touch the training: the weights equal those of a run that validates every epoch, and
+    epochs without a validation leave the metrics row's val columns empty."""
+    import dataclasses
+
+    import torch
+
+    base = tiny_train_config("base", [data["chunk"]], tmp_path / "a", epochs=7, checkpoint_every=5)
+    every = dataclasses.replace(base, out=str(tmp_path / "b"), val_every=1)
+    sparse = dataclasses.replace(base, val_every=3)
+    pa, pb = train(sparse), train(every)
+    rows = list(csv.DictReader((tmp_path / "a" / "metrics.csv").open()))
+    assert [int(r["epoch"]) for r in rows if r["val_loss"]] == [1, 3, 5, 6, 7]
+    assert all(np.isfinite(float(r["train_loss"])) for r in rows)
+    wa, wb = (torch.load(p, weights_only=False)["model"] for p in (pa, pb))
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)

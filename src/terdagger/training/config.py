@@ -36,7 +36,9 @@ class TrainConfig:
     sampling: str = "episode"  # one of SAMPLINGS
     items_per_epoch: int | None = None  # None: the whole plan of ``sampling``
     val_frac: float = 0.1  # fraction of episodes held out (split by episode, seeded)
-    val_every: int = 1  # epochs between validations (and always after the last epoch)
+    # epochs between validations (and always at the first epoch of a run, at each checkpoint and after the last);
+    # a cpu base epoch is 12 batches and its validation 10 forward passes, so validating every epoch cost ~40 %
+    val_every: int = 10
     val_starts_per_episode: int = 8  # fixed, evenly spaced validation samples per episode
     checkpoint_every: int = 50  # epochs between checkpoints (and always after the last epoch)
     seed: int = 0

@@ -284,19 +284,21 @@ def train(config: TrainConfig) -> Path:
             elapsed = time.perf_counter() - t0
             train_means = {k: v / max(seen, 1) for k, v in sums.items()}
             final = epoch + 1 == config.epochs
-            if val_ds is not None and ((epoch + 1) % config.val_every == 0 or final or epoch == start_epoch):
-                last_val = evaluate(model, val_ds, val_plan, config.batch_size, device)
+            checkpoint = (epoch + 1) % config.checkpoint_every == 0 or final
+            validated: dict[str, float] = {}  # this epoch's validation (none: the metrics row leaves it empty)
+            if val_ds is not None and ((epoch + 1) % config.val_every == 0 or checkpoint or epoch == start_epoch):
+                last_val = validated = evaluate(model, val_ds, val_plan, config.batch_size, device)
             row = {
                 "epoch": epoch + 1,
                 "step": global_step,
                 "lr": config.lr,
                 **{f"train_{k}": v for k, v in train_means.items()},
-                **{f"val_{k}": v for k, v in last_val.items()},
+                **{f"val_{k}": v for k, v in validated.items()},
                 "epoch_s": elapsed,
                 "samples_per_s": seen / max(elapsed, 1e-9),
             }
             _append_metrics(metrics_path, row)
-            if (epoch + 1) % config.checkpoint_every == 0 or final:
+            if checkpoint:
                 meta = _meta(config, epoch + 1, global_step, train_means, last_val)
                 save_checkpoint(
                     last,
