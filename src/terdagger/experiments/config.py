@@ -173,14 +173,15 @@ class ReproduceConfig:
     """tasks with Tables 5 and 6"""
     n_points: tuple[int, ...] = (10, 20, 30, 40)
     """Table 6's edited segment lengths N"""
-    jobs: int = 2
-    """stages run at once, each in its own process (independent ones: tasks, training seeds, methods)"""
-    workers: int = 1
+    jobs: int = 1
+    """stages run at once, each in its own process (independent ones: tasks, training seeds, methods); on 2
+    cores one at a time with 2 threads is faster: two trainings at once each run 2.1-2.4x slower (bench_train)"""
+    workers: int = 2
     """rollout worker processes inside a stage"""
     backend: Backend = "process"
     """process: worker processes here; ray: a Ray cluster (RAY_ADDRESS) or a local one"""
-    threads: int = 1
-    """torch threads per stage (on a shared 2-core CPU one thread per process is fastest)"""
+    threads: int = 2
+    """torch threads per stage (and per rollout worker)"""
     batch: int = 8
     """environments stepped in lock-step per evaluation worker (terdagger eval --batch)"""
     image_hw: Annotated[ImageHW | None, tyro.conf.arg(name="image-size")] = None
