@@ -34,7 +34,8 @@ def _args(tmp_path, work="work"):
             "--training-seeds", "2", "--budget-rounds", "2", "--detect-episodes", "2", "--detector", "force",  # no jams
             "--work", str(tmp_path / work),
             "--results", str(tmp_path / "res"), "--image-size", "48x64", "--max-steps", "12", "--no-videos",
-            "--jobs", "2", "--tune-trials", "2", *[v for t in sets for v in ("--set", t)]]  # fmt: skip
+            "--jobs", "2", "--threads", "1", "--workers", "1",  # tiny stages: two at once, one thread each
+            "--tune-trials", "2", *[v for t in sets for v in ("--set", t)]]  # fmt: skip
     for kind in ("act", "filic", "base", "residual", "finetune"):
         args += ["--epochs", f"{kind}=2"]  # (the tuning's two lengths: 2 epochs and 1)
     return args
