@@ -176,7 +176,7 @@ class ReproduceConfig:
     jobs: int = 1
     """stages run at once, each in its own process (independent ones: tasks, training seeds, methods); on 2
     cores one at a time with 2 threads is faster: two trainings at once each run 2.1-2.4x slower (bench_train)"""
-    workers: int = 2
+    workers: int = 1
     """rollout worker processes inside a stage"""
     backend: Backend = "process"
     """process: worker processes here; ray: a Ray cluster (RAY_ADDRESS) or a local one"""
