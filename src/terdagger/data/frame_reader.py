@@ -10,10 +10,10 @@ A lossy image array (``image_codec.FrameCodec`` inside zarr v3's ``sharding_inde
 Frame ``i`` is inner chunk ``j = i mod S`` of shard ``k = i // S``: the bytes ``[offset_j, offset_j + nbytes_j)``
 of that file, one ``FrameCodec`` chunk of one image. :class:`FrameReader` keeps each shard's index once read (and
 reads it again when the file's size or mtime changes: zarr replaces a shard file whole, by rename), then reads a
-frame with one ``os.pread`` and decodes it as zarr would (``image_codec.decode_chunk``). zarr's own ``oindex``
-awaits an event-loop round trip per chunk and per index read, ~2.5 ms a frame on the 2-core machine against
-~0.2 ms to decode one JPEG frame (docs/store.md). The frames are the same bytes decoded by the same function
-(``tests/test_data_store.py``). Anything else (another layout, a non-local store) is read by zarr.
+frame with one ``os.pread`` and decodes it as zarr would (``image_codec.decode_chunk``), without the event-loop
+round trip per chunk and per index read of zarr's ``oindex`` (the timings: docs/store.md). The frames are the same
+bytes decoded by the same function (``tests/test_store_codec.py``). Anything else (another layout, a non-local
+store) is read by zarr.
 """
 
 from __future__ import annotations

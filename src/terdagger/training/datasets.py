@@ -146,7 +146,7 @@ class _EpisodeDataset(Dataset):
 
     def _read_image_batch(self, items: Sequence[tuple[int, int]]) -> list[torch.Tensor]:
         """:meth:`_read_images` of many items: one indexed read per source and camera, so each stored chunk
-        is decoded once for the batch (and the store decodes the chunks concurrently), not once per item."""
+        is decoded once for the batch, not once per item."""
         rows: dict[int, list[int]] = {}  # source -> global rows, in item order
         where: list[tuple[int, int]] = []  # item -> (source, position in rows[source])
         for k, s in items:
