@@ -473,3 +473,31 @@ def test_validation_runs_at_the_first_epoch_every_val_every_at_checkpoints_and_a
     assert all(np.isfinite(float(r["train_loss"])) for r in rows)
     wa, wb = (torch.load(p, weights_only=False)["model"] for p in (pa, pb))
     assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_training_with_and_without_the_prefetching_thread_gives_the_same_weights(data, tmp_path, monkeypatch):
+    """The prefetching thread runs only when torch's threads leave a core spare; either way the batches and so the
+    weights are the same."""
+    import dataclasses
+
+    import torch
+
+    from terdagger.training import loop
+
+    base = tiny_train_config("base", [data["chunk"]], tmp_path / "on", epochs=3)
+    used = []
+    real_prefetch = loop.prefetch
+
+    def counting_prefetch(batches, depth=2):
+        used.append(True)
+        return real_prefetch(batches, depth)
+
+    monkeypatch.setattr(loop, "prefetch", counting_prefetch)
+    monkeypatch.setattr(loop, "_spare_core", lambda: True)
+    p_on = train(base)
+    assert len(used) == 3  # one prefetching reader per epoch
+    monkeypatch.setattr(loop, "_spare_core", lambda: False)
+    p_off = train(dataclasses.replace(base, out=str(tmp_path / "off")))
+    assert len(used) == 3
+    won, woff = (torch.load(p, weights_only=False)["model"] for p in (p_on, p_off))
+    assert won.keys() == woff.keys() and all(torch.equal(won[k], woff[k]) for k in won)

@@ -175,7 +175,8 @@ class ReproduceConfig:
     """Table 6's edited segment lengths N"""
     jobs: int = 1
     """stages run at once, each in its own process (independent ones: tasks, training seeds, methods); on 2
-    cores one at a time with 2 threads is faster: two trainings at once each run 2.1-2.4x slower (bench_train)"""
+    cores `--jobs 2 --threads 1` does 1.28x the work of one 2-thread stage on some hosts and less on others
+    (benchmarks/bench_train.py tells which; docs/speed.md)"""
     workers: int = 1
     """rollout worker processes inside a stage"""
     backend: Backend = "process"

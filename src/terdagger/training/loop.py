@@ -18,6 +18,7 @@ import csv
 import json
 import logging
 import math
+import os
 import queue
 import threading
 import time
@@ -87,6 +88,14 @@ def _batches(dataset, plan: list, batch_size: int, num_workers: int, pin: bool):
     return DataLoader(
         dataset, batch_size=batch_size, sampler=plan, num_workers=num_workers, pin_memory=pin, drop_last=False
     )
+
+
+def _spare_core() -> bool:
+    """Whether torch's threads leave a core for the prefetching thread. On 2 cores with 2 torch threads the
+    thread took a core from the compute in two of three idle ``benchmarks/bench_train.py`` runs (docs/speed.md),
+    so it runs only with a core to spare. The batches are the same either way."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return cores > torch.get_num_threads()
 
 
 def prefetch(batches: Iterable, depth: int = 2) -> Iterator:
@@ -254,7 +263,7 @@ def train(config: TrainConfig) -> Path:
             sums: dict[str, float] = {}
             seen = 0
             loader = _batches(train_ds, plan, config.batch_size, config.num_workers, pin)
-            for batch in prefetch(loader) if config.num_workers == 0 else loader:
+            for batch in prefetch(loader) if config.num_workers == 0 and _spare_core() else loader:
                 batch = _to_device(batch, device)
                 losses = model.compute_loss(batch)
                 optimizer.zero_grad(set_to_none=True)
