@@ -74,3 +74,21 @@ def test_file_fingerprint_changes_when_rewritten(tmp_path):
     a = file_fingerprint(p)
     p.write_bytes(b"bb")
     assert file_fingerprint(p) != a
+
+
+def test_sigusr1_prints_every_threads_stack_and_the_process_goes_on():
+    """``stacks_on_signal`` (the CLI and every worker register it): ``kill -USR1`` shows where a process waits."""
+    import signal
+    import subprocess
+    import sys
+
+    code = (
+        "import time; from terdagger.experiments.parallel import stacks_on_signal; stacks_on_signal();"
+        "print('ready', flush=True); time.sleep(2); print('alive', flush=True)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    proc.send_signal(signal.SIGUSR1)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0 and out.strip() == "alive"
+    assert "Current thread" in err and '<string>", line 1' in err

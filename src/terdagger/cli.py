@@ -39,6 +39,7 @@ from typing import Annotated, Any, Union, cast
 
 from terdagger.errors import UsageError, one_line, options_checked, user_errors
 from terdagger.experiments.config import ReproduceOptions, RoundOptions
+from terdagger.experiments.parallel import stacks_on_signal
 from terdagger.options import (
     CollectOptions,
     CompareOptions,
@@ -580,6 +581,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         opts = parse(argv)
         logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
         logging.getLogger("terdagger").setLevel(logging.INFO)  # ours at INFO; other libraries' only from WARNING
+        stacks_on_signal()  # kill -USR1 PID: where this process waits
         command = next(c for c in COMMANDS.values() if type(opts) is c.options)
         return int(command.run(opts) or 0)
     except KeyboardInterrupt:

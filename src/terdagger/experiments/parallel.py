@@ -17,8 +17,11 @@ function (picklable); workers cache environments and policies between jobs (``wo
 
 from __future__ import annotations
 
+import faulthandler
 import multiprocessing
 import os
+import signal
+import sys
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -55,8 +58,15 @@ def worker_pool(workers: int) -> ProcessPoolExecutor:
     if pool is None:
         ctx = multiprocessing.get_context("forkserver")
         ctx.set_forkserver_preload(list(PRELOAD))
-        pool = _POOLS[workers] = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+        pool = _POOLS[workers] = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=stacks_on_signal)
     return pool
+
+
+def stacks_on_signal() -> None:
+    """``kill -USR1 PID`` prints every thread's Python stack of this process to its stderr and lets it go on:
+    where a run that stopped making progress waits. Registered by the CLI and in every worker process."""
+    if hasattr(signal, "SIGUSR1"):
+        faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
 
 
 def shutdown_pools() -> None:

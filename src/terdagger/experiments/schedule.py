@@ -14,6 +14,7 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 
 from terdagger.experiments.ledger import read_ledger
+from terdagger.experiments.parallel import stacks_on_signal
 from terdagger.experiments.stages import Graph, StageContext, Status, gone, held_elsewhere, run_stage
 
 POLL_S = 2.0  # how often to look again while only other processes' stages are left
@@ -73,7 +74,7 @@ def run_graph(
     if jobs > 1:
         import multiprocessing as mp
 
-        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"))
+        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"), initializer=stacks_on_signal)
     failure: BaseException | None = None
     try:
         while True:
