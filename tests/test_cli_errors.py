@@ -191,6 +191,17 @@ def test_parse_raises_usage_errors_and_builds_the_dataclasses():
         parse(["collect", "--task", "usb", "--out", "o", "--image-size", "481x64"])
 
 
+def test_a_list_flag_given_twice_is_refused_not_cut_to_its_last_use():
+    """tyro keeps only the last of ``--residual A --residual B``; the CLI refuses it (``--set`` and ``--epochs``
+    stay repeatable), and ``--residual A B`` keeps both."""
+    with pytest.raises(UsageError, match=r"--residual was given 2 times; give all its values after one --residual"):
+        parse(["eval", "--task", "usb", "--policy", "p.pt", "--residual", "a.pt", "--residual=b.pt"])
+    with pytest.raises(UsageError, match="--tasks was given 2 times"):
+        parse(["reproduce", "--tasks", "usb", "--tasks", "two_pin"])
+    both = parse(["eval", "--task", "usb", "--policy", "p.pt", "--residual", "a.pt", "b.pt"])
+    assert [p.name for p in both.residual] == ["a.pt", "b.pt"]
+
+
 # flags that are not their field's name
 FLAG = {"residual_overrides": "set", "overrides": "set", "image_hw": "image-size"}
 

@@ -543,6 +543,34 @@ def _tyro_error(text: str) -> str:
     return message or " ".join(text.split())
 
 
+def _list_flags(cls: type) -> set[str]:
+    """The flags of ``cls`` (and of the dataclasses it nests, whose flags tyro flattens) that take several
+    values after one flag (``--residual A B``): a tuple or list field."""
+    import typing
+
+    flags: set[str] = set()
+    for f in fields(cls):
+        hint = typing.get_type_hints(cls, include_extras=True)[f.name]
+        extras: tuple = ()
+        if typing.get_origin(hint) is Annotated:
+            hint, *rest = typing.get_args(hint)
+            extras = tuple(rest)
+        if isinstance(hint, type) and hasattr(hint, "__dataclass_fields__"):
+            flags |= _list_flags(hint)
+        elif {typing.get_origin(a) for a in (hint, *typing.get_args(hint))} & {tuple, list}:
+            name = next((e.name for e in extras if getattr(e, "name", None)), f.name)
+            flags.add("--" + name.replace("_", "-"))
+    return flags
+
+
+def _refuse_repeated_lists(options: type, args: Sequence[str]) -> None:
+    """tyro keeps only the last of ``--residual A --residual B``: refuse it rather than drop A silently."""
+    given = [a.split("=", 1)[0] for a in args if a.startswith("--")]
+    for flag in sorted(_list_flags(options)):
+        if (n := given.count(flag)) > 1:
+            raise UsageError(f"{flag} was given {n} times; give all its values after one {flag} (e.g. {flag} A B)")
+
+
 def parse(argv: Sequence[str]) -> Any:
     """``[COMMAND, *options]`` -> that command's options dataclass. A usage error (an unknown option or command,
     a bad value) raises :class:`UsageError` with tyro's message on one line; ``--help`` prints and exits 0."""
@@ -561,6 +589,8 @@ def parse(argv: Sequence[str]) -> Any:
             )
         ]
         prog, args, description = "terdagger", argv, DESCRIPTION
+    if argv and argv[0] in COMMANDS:
+        _refuse_repeated_lists(target, args)
     captured = io.StringIO()
     try:
         with contextlib.redirect_stderr(captured):

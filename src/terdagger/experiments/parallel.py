@@ -65,8 +65,13 @@ def worker_pool(workers: int) -> ProcessPoolExecutor:
 def stacks_on_signal() -> None:
     """``kill -USR1 PID`` prints every thread's Python stack of this process to its stderr and lets it go on:
     where a run that stopped making progress waits. Registered by the CLI and in every worker process."""
-    if hasattr(signal, "SIGUSR1"):
-        faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
+    if not hasattr(signal, "SIGUSR1"):
+        return
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):  # a captured stderr (tests, notebooks): the process's own
+        fd = 2
+    faulthandler.register(signal.SIGUSR1, file=fd, all_threads=True)
 
 
 def shutdown_pools() -> None:
