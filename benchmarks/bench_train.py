@@ -5,13 +5,15 @@ the data path before and after its fix, channels_last, and two training processe
     python benchmarks/bench_train.py --steps 20 --store data/usb_base.zarr
 
 Models: the cpu profile's (real size, batch 8, 120x160). Stores: ``--store`` (base, e.g. a collected one),
-else synthetic ones (8 episodes x 250 steps, lossless; their flat images decode faster than rendered ones);
-the residual reads a synthetic residual store. Measured in this process, interleaved per repetition:
+else synthetic ones (8 episodes x 250 steps, their frames stored with ``--codec``: JPEG 90 by default, as
+``terdagger collect`` stores them; ``--codec lossless`` for the older figures); the residual reads a synthetic
+residual store. Measured in this process, interleaved per repetition:
 
 * ``compute``: forward + backward + optimiser on one batch already in memory (the pure compute step);
 * ``before``: the loop's step with the old data path (one item at a time, each camera read per item, no
-  prefetch); ``batched``: batched reads, no prefetch; ``after``: batched reads + the prefetching thread
-  (``terdagger.training.loop.prefetch``);
+  prefetch); ``batched``: batched reads, no prefetch; ``prefetch``: batched reads + the prefetching thread
+  (``terdagger.training.loop.prefetch``); ``after``: the one of the two that ``train`` takes with these threads
+  (``after_is``: it prefetches only with a core to spare);
 * ``parts``: data (the old loader's wait per batch), forward, backward, optimiser medians;
 * ``channels_last``: the compute step with the model's weights in channels_last, as a ratio to ``compute``;
 * ``two_procs``: two processes running the compute step at once with 1 and 2 threads each, against one alone.
@@ -45,7 +47,7 @@ class _OneByOne:
         return self.ds[item]
 
 
-def _setup(kind: str, store: str | None, tmp: str, threads: int):
+def _setup(kind: str, store: str | None, tmp: str, threads: int, codec: str | None = None):
     import numpy as np
     import torch
 
@@ -60,7 +62,9 @@ def _setup(kind: str, store: str | None, tmp: str, threads: int):
     torch.manual_seed(0)
     cfg = policy_config("cpu", kind)
     if kind == "residual" or store is None:
-        store = write_synthetic_store(f"{tmp}/{kind}.zarr", 8, 250, cfg.image_hw, seed=0, residual=kind == "residual")
+        store = write_synthetic_store(
+            f"{tmp}/{kind}.zarr", 8, 250, cfg.image_hw, seed=0, residual=kind == "residual", image_codec=codec
+        )
     src = EpisodeStore.open(store)
     eps = all_episodes([src])
     if kind == "residual":
@@ -110,16 +114,17 @@ def _loop_s(model, opt, batches, steps: int, parts: dict | None = None) -> float
     return statistics.median(ts)
 
 
-def measure(kind: str, store: str | None, steps: int, reps: int, threads: int) -> dict:
+def measure(kind: str, store: str | None, steps: int, reps: int, threads: int, codec: str | None) -> dict:
     import torch
 
-    from terdagger.training.loop import prefetch
+    from terdagger.training.loop import _spare_core, prefetch
 
     with tempfile.TemporaryDirectory() as tmp:
-        ds, model, opt, plan, store = _setup(kind, store, tmp, threads)
+        ds, model, opt, plan, store = _setup(kind, store, tmp, threads, codec)
+        training_path = "prefetch" if _spare_core() else "batched"  # what `train` does with these threads
         fixed = next(iter(_loader(ds, plan, True)))
         _step(model, opt, fixed)  # warm-up
-        res: dict[str, list[float]] = {"compute": [], "before": [], "batched": [], "after": [], "channels_last": []}
+        res: dict[str, list[float]] = {"compute": [], "before": [], "batched": [], "prefetch": [], "channels_last": []}
         parts = {"data": [], "forward": [], "backward": [], "optimiser": []}
         off = 8
         for _ in range(reps):  # interleaved, so load changes hit every variant alike
@@ -133,19 +138,23 @@ def measure(kind: str, store: str | None, steps: int, reps: int, threads: int) -
             chunk = plan[off : off + 8 * (steps + 2)]
             off += 8 * (steps + 2)
             gen = prefetch(_loader(ds, chunk, True))
-            res["after"].append(_loop_s(model, opt, gen, steps))
+            res["prefetch"].append(_loop_s(model, opt, gen, steps))
             gen.close()
             model.to(memory_format=torch.channels_last)
             res["channels_last"].append(_loop_s(model, opt, iter(lambda: fixed, None), steps))
             model.to(memory_format=torch.contiguous_format)
     med = {k: statistics.median(v) for k, v in res.items()}
+    med["after"] = med[training_path]
     return {
         "store": store,
+        "image_codec": str(getattr(ds.sources[0], "image_codec", "?")),
+        "after_is": training_path,
         "step_s": med,
         "parts_s": {k: statistics.median(v) for k, v in parts.items()},
         "step_ratio_vs_compute": med["after"] / med["compute"],
         "step_ratio_vs_compute_before": med["before"] / med["compute"],
         "step_ratio_vs_compute_batched": med["batched"] / med["compute"],
+        "step_ratio_vs_compute_prefetch": med["prefetch"] / med["compute"],
         "channels_last_ratio_vs_compute": med["channels_last"] / med["compute"],
     }
 
@@ -177,6 +186,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=8)
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--codec", default="jpeg", help="the synthetic stores' image codec (jpeg: collect's default)")
     ap.add_argument("--no-two-procs", action="store_true")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -184,9 +194,9 @@ def main() -> None:
         print(_child(args.child, args.steps, args.threads))
         return
     store = args.store
-    out: dict = {"threads": args.threads, "steps": args.steps, "reps": args.reps}
+    out: dict = {"threads": args.threads, "steps": args.steps, "reps": args.reps, "codec": args.codec}
     for kind in ("base", "residual"):
-        m = measure(kind, store, args.steps, args.reps, args.threads)
+        m = measure(kind, store, args.steps, args.reps, args.threads, args.codec)
         out[kind] = m
         out[f"{kind}_step_ratio_vs_compute"] = m["step_ratio_vs_compute"]
         out[f"{kind}_step_ratio_vs_compute_before"] = m["step_ratio_vs_compute_before"]

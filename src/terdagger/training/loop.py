@@ -92,7 +92,7 @@ def _batches(dataset, plan: list, batch_size: int, num_workers: int, pin: bool):
 
 def _spare_core() -> bool:
     """Whether torch's threads leave a core for the prefetching thread. On 2 cores with 2 torch threads the
-    thread took a core from the compute in two of three idle ``benchmarks/bench_train.py`` runs (docs/speed.md),
+    thread took a core from the compute in three of four idle ``benchmarks/bench_train.py`` runs (docs/speed.md),
     so it runs only with a core to spare. The batches are the same either way."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return cores > torch.get_num_threads()

@@ -73,9 +73,16 @@ def synthetic_episode(
 
 
 def write_synthetic_store(
-    path: str | Path, n_episodes: int, n_steps: int, image_hw: tuple[int, int], seed: int = 0, residual: bool = False
+    path: str | Path,
+    n_episodes: int,
+    n_steps: int,
+    image_hw: tuple[int, int],
+    seed: int = 0,
+    residual: bool = False,
+    image_codec: str | None = None,
 ) -> Path:
-    """Write ``n_episodes`` synthetic episodes into a new ``EpisodeStore`` at ``path``."""
+    """Write ``n_episodes`` synthetic episodes into a new ``EpisodeStore`` at ``path`` (its frames stored with
+    ``image_codec``, as :meth:`EpisodeStore.create` takes it; None: lossless)."""
     from terdagger.data import EpisodeStore, float_key, pose_key
 
     extra = (
@@ -85,7 +92,11 @@ def write_synthetic_store(
     )
     rng = np.random.default_rng(seed)
     with EpisodeStore.create(
-        path, meta={"task": "synthetic", "fps": 50}, image_hw=cast(tuple[int, int], tuple(image_hw)), extra_keys=extra
+        path,
+        meta={"task": "synthetic", "fps": 50},
+        image_hw=cast(tuple[int, int], tuple(image_hw)),
+        extra_keys=extra,
+        image_codec=image_codec,
     ) as store:
         for e in range(n_episodes):
             store.add_episode(synthetic_episode(rng, n_steps, image_hw, residual), episode_meta={"seed": seed, "i": e})
