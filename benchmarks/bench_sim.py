@@ -29,14 +29,21 @@ from terdagger.sim import InsertionEnv, Realism  # noqa: E402
 from terdagger.sim.scene import CONTACT_TIMECONST_S, LEGACY_CONTACT_TIMECONST_S, set_contact_timeconst  # noqa: E402
 
 
+# the target's lateral offset that presses the plug on the socket's wall: 1 mm left usb, two_pin and three_pin
+# without a contact under the franky-mirrored law (the plug rests inside the 0.05 mm clearance); 2-5 mm touch
+LEAN_M = 0.003
+
+
 def in_contact_state(task: str, native_ccd: bool = False, contact_timeconst_s: float = CONTACT_TIMECONST_S) -> InsertionEnv:
     env = InsertionEnv(task, cameras=(), realism=Realism(), native_ccd=native_ccd)
     set_contact_timeconst(env.model, contact_timeconst_s)
     run_scripted_episode(env, seed=0)
     press = env.target_tcp_pose(0.006)
-    press[0] += 0.001  # lean on a wall
+    press[0] += LEAN_M  # lean on a wall
     env.robot.set_target(press)
-    env.robot.run(0.3)
+    env.robot.run(1.0)  # the contact chatters for ~0.6 s before the plug rests on the wall
+    if env.robot.data.ncon == 0:
+        raise SystemExit(f"{task}: no contact after leaning {LEAN_M * 1e3:.0f} mm on a wall (the timing needs one)")
     return env
 
 
@@ -119,6 +126,7 @@ def main() -> None:
     res = {
         "task": args.task,
         "contacts": ncon,
+        "lean_m": LEAN_M,
         "mj_step_us": round(mj, 2),
         "control_step_us": round(cs, 2),
         "overhead_ratio": round(cs / mj, 3),

@@ -298,3 +298,27 @@ def test_joint_friction_opposes_the_joint_velocity_with_the_fr3_frictionloss():
         np.testing.assert_allclose(e.robot.contact_joint_torques()[:7], 0.0, atol=1e-12)  # ... the sensor not
         np.testing.assert_allclose(obs["ee_wrench"], 0.0, atol=1e-9)
     assert sliding == set(range(7))
+
+
+def test_frames_are_the_same_whatever_llvmpipes_thread_count():
+    """The renderer sets LP_NUM_THREADS=0 (faster on small frames); the pixels equal those of llvmpipe's own threads."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import hashlib, numpy as np; from terdagger.sim import InsertionEnv; h = hashlib.sha256()\n"
+        "for task, hw in (('two_pin', (120, 160)), ('usb', (480, 640))):\n"
+        "    env = InsertionEnv(task, image_hw=hw, cameras=('front', 'wrist')); obs, _ = env.reset(seed=5)\n"
+        "    for _ in range(5): obs, *_ = env.step(env.target_tcp_pose(-0.01))\n"
+        "    [h.update(np.ascontiguousarray(obs[k]).tobytes()) for k in ('front', 'wrist')]; env.close()\n"
+        "print(os.environ['LP_NUM_THREADS'], h.hexdigest())"
+    ).replace("print(", "import os; print(")
+    out = {}
+    for n in (None, "2"):
+        env = {k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"} | ({} if n is None else {"LP_NUM_THREADS": n})
+        res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+        assert res.returncode == 0, res.stderr[-2000:]
+        threads, digest = res.stdout.split()[-2:]
+        out[threads] = digest
+    assert sorted(out) == ["0", "2"] and out["0"] == out["2"]

@@ -17,6 +17,10 @@ import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+# llvmpipe rasterises in the calling thread: its worker threads cost more than they give on 120x160 frames (a
+# scripted usb episode with both cameras: real-time factor 10.6 against 8.8 with its default threads, idle 2-core
+# machine; the pixels are the same, tests/test_env.py). A user's LP_NUM_THREADS wins.
+os.environ.setdefault("LP_NUM_THREADS", "0")
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
