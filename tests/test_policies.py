@@ -323,6 +323,26 @@ def test_posterior_and_reconstruct(stores):
         fitted_policy("residual", stores)[0].posterior(obs, a, w)
 
 
+def test_latent_spread_is_the_std_of_chunks_decoded_from_seeded_prior_samples(stores):
+    """The base CVAE's uncertainty (C.U.R.'s, without a residual ensemble) against decodes one latent at a time."""
+    pol, _ = fitted_policy("base", stores)
+    pol.model.eval()
+    obs, _ = observation()
+    z = torch.randn(5, pol.config.latent_dim, generator=torch.Generator().manual_seed(3))
+    images, pose, wrench = pol._state(obs, batched=False, need_wrench=True)
+    with torch.inference_mode():
+        one_by_one = np.stack([pol.model.predict(images, pose, wrench, z=z[i : i + 1])[0][0, :, :3].numpy()
+                               for i in range(5)])  # fmt: skip
+    expected = one_by_one.std(axis=0).mean()
+    spread = pol.latent_spread(obs, samples=5, seed=3)
+    assert spread == pytest.approx(expected, rel=1e-4) and spread > 0  # an untrained decoder uses z
+    assert pol.latent_spread(obs, samples=5, seed=3) == spread  # seeded
+    with pytest.raises(ValueError, match="samples >= 2"):
+        pol.latent_spread(obs, samples=1)
+    with pytest.raises(TypeError, match="chunk policy"):
+        fitted_policy("residual", stores)[0].latent_spread(obs)
+
+
 def test_nan_output_raises_clear_error(stores):
     obs, base_action = observation()
     for policy_type in ("base", "residual"):

@@ -149,14 +149,16 @@ class Cell:
         )
 
     def _uncertainty(self) -> float:
-        """The residual ensemble's disagreement now: the mean over x, y, z of its members' std of dp [m]
-        (0 without an ensemble)."""
+        """C.U.R.'s uncertainty now [m]: with a residual ensemble its members' disagreement (the mean over x, y, z of
+        their std of dp); with one residual (or none) the base CVAE's spread over latent samples
+        (``PolicyHandle.latent_spread``, seeded by the robot and step)."""
         members = getattr(self.runner.residual, "members", None)
-        if not members or not self.rows["base_action"]:
-            return 0.0
-        base = self.rows["base_action"][-1]
-        dp = np.stack([m.raw_residual(self.obs, base)[:3] for m in members])  # (M, 3)
-        return float(dp.std(axis=0).mean())
+        if members and self.rows["base_action"]:
+            base = self.rows["base_action"][-1]
+            dp = np.stack([m.raw_residual(self.obs, base)[:3] for m in members])  # (M, 3)
+            return float(dp.std(axis=0).mean())
+        base_runner = getattr(self.runner, "base", self.runner)  # a residual runner's base, or the base runner itself
+        return base_runner.policy.latent_spread(self.obs, seed=self.index * 1_000_003 + self.t)
 
     # -- interventions ---------------------------------------------------------------------------------------
     def intervene_sim(self, human: HumanModel) -> Correction:

@@ -2,7 +2,8 @@
 
 A :class:`HelpRequest` carries what the allocation policies rank by (``terdagger.fleet.allocation``): the detector's
 score at the alarm and its threshold (risk), whether a constraint was violated at the alarm (a jam, or the force
-over the task's jam limit), and the residual ensemble's disagreement (uncertainty), plus context for the dashboard.
+over the task's jam limit), and the policy's uncertainty (the residual ensemble's disagreement, else the base CVAE's
+latent spread), plus context for the dashboard.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ class HelpRequest:
     score: float  # the detector's score at the alarm (its units: N+Nm for the force detector)
     threshold: float  # the detector's threshold c, same units
     constraint: bool = False  # a constraint violation at the alarm: a jam or |F| over the task's jam force
-    uncertainty: float = 0.0  # disagreement of the residual ensemble's members [m] (0 without an ensemble)
+    uncertainty: float = 0.0  # the residual ensemble's disagreement, else the base's latent spread [m]
     seq: int = 0  # arrival order, set by the queue
     context: dict = field(default_factory=dict, compare=False)  # seed, episode, step, ...
 

@@ -144,6 +144,26 @@ class PolicyHandle:
 
     # -- chunk policies ------------------------------------------------------------------------
 
+    def latent_spread(self, obs: Mapping[str, Any], samples: int = 8, seed: int = 0) -> float:
+        """The CVAE's own uncertainty at ``obs`` [m]: the chunk decoded with ``samples`` latents ``z ~ N(0, I)``
+        (seeded; the prior its KL term pulls the posterior toward) instead of ``z = 0``; the std over samples of the
+        chunk's positions, averaged over steps and x, y, z. Near 0 where the latent carries nothing (the
+        demonstrations agree, or the decoder ignores it)."""
+        cfg = self._require_chunk("latent_spread")
+        if samples < 2:
+            raise ValueError(f"latent_spread needs samples >= 2, got {samples}")
+        model = cast(ChunkCVAE, self.model)
+        images, pose, wrench = self._state(obs, batched=False, need_wrench=cfg.wrench_input)
+        z = torch.randn(samples, cfg.latent_dim, generator=torch.Generator().manual_seed(seed)).to(self.device)
+
+        def rep(x: torch.Tensor | None) -> torch.Tensor | None:
+            return None if x is None else x.expand(samples, *x.shape[1:])
+
+        with torch.inference_mode():
+            poses, _ = model.predict(cast(torch.Tensor, rep(images)), cast(torch.Tensor, rep(pose)), rep(wrench), z=z)
+        positions = _check_finite("poses", poses, self.type)[..., :3]  # (samples, n, 3)
+        return float(positions.std(axis=0).mean())
+
     def predict_chunks(self, obs: Mapping[str, Any]) -> ChunkPrediction:
         """Batched :meth:`predict_chunk`: arrays with a leading batch axis -> ``(B, n, 7)``, ``(B, n, 6)``."""
         return self._predict(obs, batched=True)
