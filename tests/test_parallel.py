@@ -92,3 +92,43 @@ def test_sigusr1_prints_every_threads_stack_and_the_process_goes_on():
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0 and out.strip() == "alive"
     assert "Current thread" in err and '<string>", line 1' in err
+
+
+def test_a_spawned_worker_that_kept_a_rollout_pool_exits(tmp_path):
+    """A ``reproduce --jobs 2 --workers 2`` stage worker keeps its rollout pool. Once that pool's workers had
+    rendered, the stage worker's exit waited for them forever (multiprocessing joins its children at exit; the pool's
+    closed queues did not end them), so the stage pool never shut down. A finalizer now shuts the kept pools down
+    first. Without it this run stops at the shutdown (seen: `kill -USR1` on the stage worker, docs/reproduce.md)."""
+    import os
+    import subprocess
+    import sys
+
+    (tmp_path / "stagework.py").write_text(
+        "_ENV = {}\n"
+        "def render(i):\n"
+        "    from terdagger.sim import InsertionEnv\n"
+        "    env = _ENV.get('e') or _ENV.setdefault('e', InsertionEnv('usb', image_hw=(48, 64)))\n"
+        "    obs, _ = env.reset(seed=i)\n"
+        "    return int(obs['front'].sum() > 0)\n"
+        "def stage(_):\n"
+        "    from terdagger.experiments.parallel import parallel_map\n"
+        "    return list(parallel_map(render, [0, 1, 2], workers=2))\n"
+    )
+    (tmp_path / "main.py").write_text(
+        "import multiprocessing as mp\n"
+        "from concurrent.futures import ProcessPoolExecutor\n"
+        "import stagework\n"
+        "if __name__ == '__main__':\n"
+        "    pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context('spawn'))\n"
+        "    print(pool.submit(stagework.stage, 0).result(), flush=True)\n"
+        "    pool.shutdown(wait=True)\n"
+        "    print('shut down', flush=True)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
+    try:
+        res = subprocess.run([sys.executable, str(tmp_path / "main.py")], capture_output=True, text=True, env=env,
+                             timeout=120)  # fmt: skip
+    except subprocess.TimeoutExpired as exc:
+        raise AssertionError(f"the stage pool did not shut down: {exc.stdout!r}") from None
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.split("\n")[:2] == ["[1, 1, 1]", "shut down"]

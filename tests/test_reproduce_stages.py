@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from terdagger.experiments.ledger import Ledger, fingerprint, read_ledger
-from terdagger.experiments.schedule import critical_path, priorities, run_graph
+from terdagger.experiments.schedule import critical_path, priorities, progress, run_graph
 from terdagger.experiments.stages import Graph, Stage, StageContext, Status, migrate, run_stage, stage_key
 
 
@@ -237,6 +237,19 @@ def test_priorities_and_the_critical_path_follow_the_longest_chain():
     assert prio == {"e": 3, "b": 23, "a": 5, "d": 24}
     cp = critical_path(g, {"d": 10.0, "b": 5.0, "a": 30.0, "e": 1.0})
     assert cp == {"stages": ["d", "a", "e"], "seconds": 41.0}
+
+
+def test_progress_counts_the_stages_done_and_estimates_what_is_left_from_their_seconds_per_cost():
+    g = Graph([Stage(name="d", fn=_write, task="t", cost=1), Stage(name="b", fn=_write, task="t", cost=20,
+               inputs=(("x", "d"),)), Stage(name="a", fn=_write, task="t", cost=3, inputs=(("x", "d"),))])  # fmt: skip
+    recorded = {"d": {"key": stage_key(g["d"], {}), "seconds": 120.0}}
+    status = Status(g, recorded)
+    # 120 s for 1 unit of cost; 23 units left -> 46 min on 1 job, 23 on 2
+    assert progress(g, status, set(g.stages)) == "1/3 stages done, ~46 min left"
+    assert progress(g, status, set(g.stages), jobs=2) == "1/3 stages done, ~23 min left"
+    recorded["d"]["seconds"] = 600.0
+    assert progress(g, Status(g, recorded), set(g.stages)) == "1/3 stages done, ~3.8 h left"
+    assert progress(g, Status(g, {}), {"d", "a"}) == "0/2 stages done"  # nothing timed yet: no estimate
 
 
 def test_a_version_1_ledger_is_migrated_once(tmp_path):

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import faulthandler
 import multiprocessing
+import multiprocessing.util
 import os
 import signal
 import sys
@@ -56,6 +57,11 @@ def worker_pool(workers: int) -> ProcessPoolExecutor:
     """The kept pool of ``workers`` processes, started on first use from a forkserver."""
     pool = _POOLS.get(workers)
     if pool is None:
+        if not _POOLS:
+            # A process started by multiprocessing (a `reproduce --jobs 2` stage worker) joins its child processes
+            # when it exits, before the interpreter shuts the pools down: the kept pool's idle workers would be
+            # waited for forever. Finalizers run first, so this one shuts the pools down in time.
+            multiprocessing.util.Finalize(None, shutdown_pools, exitpriority=100)  # before the pools' own queues close
         ctx = multiprocessing.get_context("forkserver")
         ctx.set_forkserver_preload(list(PRELOAD))
         pool = _POOLS[workers] = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=stacks_on_signal)

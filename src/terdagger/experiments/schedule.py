@@ -57,6 +57,20 @@ def _to_launch(graph: Graph, status: Status, wanted: set[str], busy: set[str]) -
     return [n for n in launch if n not in busy], left
 
 
+def progress(graph: Graph, status: Status, wanted: set[str], jobs: int = 1) -> str:
+    """``"k/N stages done, ~T left"``: T from the seconds the finished stages took per unit of their declared
+    cost, applied to the cost of those left and shared by ``jobs`` (a rough guide: costs are estimates)."""
+    names = [n for n in graph.stages if n in wanted]
+    done = [n for n in names if status.done(n)]
+    text = f"{len(done)}/{len(names)} stages done"
+    spent = sum(float(status.recorded[n].get("seconds") or 0.0) for n in done)
+    cost_done = sum(graph[n].cost for n in done)
+    if spent > 0 and cost_done > 0:
+        left_s = spent / cost_done * sum(graph[n].cost for n in names if not status.done(n)) / max(jobs, 1)
+        text += f", ~{left_s / 3600:.1f} h left" if left_s >= 3600 else f", ~{left_s / 60:.0f} min left"
+    return text
+
+
 def run_graph(
     graph: Graph,
     ctx: StageContext,
@@ -92,7 +106,7 @@ def run_graph(
             ready.sort(key=lambda n: -prio.get(n, graph[n].cost))
             if failure is None:
                 for name in ready[: max(0, jobs - len(running))]:
-                    log(f"stage {name}")
+                    log(f"stage {name} ({progress(graph, status, wanted, jobs)})")
                     if pool is None:
                         t0 = time.perf_counter()
                         happened[name] = run_stage(graph[name], ctx)
