@@ -292,3 +292,22 @@ def test_the_ledger_copy_and_import_keep_a_tasks_stages_and_test_evaluations(tmp
     assert import_stages(tmp_path / "copy", fresh, "usb") == ["usb/demos"]
     assert import_stages(tmp_path / "copy", fresh, "usb") == []  # what it has stays its own
     assert len(read_ledger(fresh / "stages.json")["test_evaluations"]) == 1
+
+
+def test_a_cells_evaluation_takes_one_torch_thread_whatever_the_stages_threads(tmp_path, monkeypatch):
+    """As `terdagger eval` does, so a published checkpoint's evaluation gives the cell's outcomes (floats differ
+    between thread counts)."""
+    from terdagger.experiments import evaluate, reproduce
+
+    seen = {}
+
+    def fake_evaluate(*args, **kw):
+        seen.update(kw)
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(evaluate, "evaluate_policy", fake_evaluate)
+    ctx = StageContext(work=tmp_path, ledger=tmp_path / "stages.json", results=tmp_path / "res", threads=2)
+    p = {"task": "usb", "trials": 2, "sealed": False, "max_steps": 5, "batch": 8, "test_range": 0}
+    with pytest.raises(RuntimeError, match="stop here"):
+        reproduce._evaluate(ctx, p, {"policy": [{"path": "base.pt"}]}, [])
+    assert seen["threads"] == 1 and seen["batch"] == 8

@@ -182,7 +182,8 @@ class ReproduceConfig:
     backend: Backend = "process"
     """process: worker processes here; ray: a Ray cluster (RAY_ADDRESS) or a local one"""
     threads: int = 2
-    """torch threads per stage (and per rollout worker)"""
+    """torch threads per stage (and per rollout worker); a cell's evaluation always takes one, as `terdagger
+    eval` does, so a published checkpoint's evaluation gives the cell's per-trial outcomes"""
     batch: int = 8
     """environments stepped in lock-step per evaluation worker (terdagger eval --batch)"""
     image_hw: Annotated[ImageHW | None, tyro.conf.arg(name="image-size")] = None

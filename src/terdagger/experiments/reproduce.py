@@ -279,7 +279,9 @@ def _evaluate(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path]) -> 
         p["trials"],
         seed0=seed0,
         workers=ctx.workers,
-        threads=ctx.threads,
+        # one torch thread, as `terdagger eval` rolls out: another count changes the policies' floats, and a
+        # published checkpoint's evaluation must give the cell's per-trial outcomes (docs/reproduce.md)
+        threads=1,
         max_steps=p["max_steps"],
         backend=ctx.backend,
         sealed=p["sealed"],
