@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -59,6 +60,44 @@ class Teleop:
     goal: np.ndarray
     sent: np.ndarray
     record: Correction = field(default_factory=Correction)
+
+
+class FleetCell(Protocol):
+    """What the fleet (``fleet.Fleet``, the dashboard) reads and calls of a robot cell: a :class:`Cell` here, or a
+    ``fleet.remote.RemoteCell`` whose cell lives in a Ray actor. Stepping a cell's policy is its stepper's part
+    (``fleet.CellStepper``)."""
+
+    index: int
+    seed: int | None
+    t: int
+    last_score: float
+    alarm: Alarm | None
+    teleop: Teleop | None
+    detector: Any  # its configuration: ``name``, ``threshold``
+    runner: Any  # ``runner.base``: the base policy's runner (the corrections writer's re-evaluation)
+
+    @property
+    def image_hw(self) -> tuple[int, int]: ...
+
+    def start(self, seed: int) -> None: ...
+
+    def hold(self, score: float) -> None: ...
+
+    def intervene_sim(self, human: HumanModel) -> Correction: ...
+
+    def teleop_begin(self) -> None: ...
+
+    def jog(self, d_xyz_m, d_rot_rad=(0.0, 0.0, 0.0)) -> None: ...
+
+    def teleop_step(self) -> str | None: ...
+
+    def hand_back(self) -> Correction: ...
+
+    def thumbnail(self) -> np.ndarray | None: ...
+
+    def arrays(self) -> dict[str, np.ndarray]: ...
+
+    def tcp_pose(self) -> np.ndarray: ...
 
 
 class Cell:
@@ -151,14 +190,17 @@ class Cell:
     def _uncertainty(self) -> float:
         """C.U.R.'s uncertainty now [m]: with a residual ensemble its members' disagreement (the mean over x, y, z of
         their std of dp); with one residual (or none) the base CVAE's spread over latent samples
-        (``PolicyHandle.latent_spread``, seeded by the robot and step)."""
+        (``PolicyHandle.latent_spread``, seeded by the robot and step); 0 for a runner without a policy."""
         members = getattr(self.runner.residual, "members", None)
         if members and self.rows["base_action"]:
             base = self.rows["base_action"][-1]
             dp = np.stack([m.raw_residual(self.obs, base)[:3] for m in members])  # (M, 3)
             return float(dp.std(axis=0).mean())
         base_runner = getattr(self.runner, "base", self.runner)  # a residual runner's base, or the base runner itself
-        return base_runner.policy.latent_spread(self.obs, seed=self.index * 1_000_003 + self.t)
+        handle = getattr(base_runner, "policy", None)  # (a scripted runner, e.g. in tests, has no policy: 0)
+        if handle is None:
+            return 0.0
+        return handle.latent_spread(self.obs, seed=self.index * 1_000_003 + self.t)
 
     # -- interventions ---------------------------------------------------------------------------------------
     def intervene_sim(self, human: HumanModel) -> Correction:

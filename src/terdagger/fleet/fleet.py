@@ -21,9 +21,10 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -31,7 +32,7 @@ from terdagger.detect import thresholds_of
 from terdagger.errors import UsageError
 from terdagger.experts import HumanModel
 from terdagger.fleet.allocation import Allocation
-from terdagger.fleet.cell import Cell
+from terdagger.fleet.cell import Cell, FleetCell
 from terdagger.fleet.metrics import POLICY_DT_S, ROHE_LAMBDA, EpisodeRecord, StateClock, finite_json, fleet_metrics
 from terdagger.fleet.queue import HelpQueue, HelpRequest
 from terdagger.jsonl import append_jsonl
@@ -51,21 +52,21 @@ class CellStepper:
     This one asks each cell's runner in turn (today's runners, batch 1); a batched runner can replace it, and
     ``fleet.remote.RemoteStepper`` steps cells that live in Ray actors."""
 
-    def actions(self, cells: list[Cell]) -> list:
+    def actions(self, cells: Sequence[FleetCell]) -> list:
         out = []
-        for cell in cells:
+        for cell in cast(Sequence[Cell], cells):  # this stepper's cells are Cells in this process
             try:
                 out.append(cell.policy_step())
             except PolicyOutputError as exc:
                 out.append(exc)
         return out
 
-    def advance(self, cells: list[Cell]) -> list[str | None]:
+    def advance(self, cells: Sequence[FleetCell]) -> list[str | None]:
         """One policy step of every cell in ``cells``: the policy's actions, then each cell scores, records and
         executes its own (``Cell.apply``; ``Cell.policy_fault`` for a policy that gave no usable action)."""
         return [
             cell.policy_fault(step) if isinstance(step, PolicyOutputError) else cell.apply(step)
-            for cell, step in zip(cells, self.actions(cells))
+            for cell, step in zip(cast(Sequence[Cell], cells), self.actions(cells))
         ]
 
     def close(self) -> None:
@@ -86,10 +87,10 @@ class BatchedCellStepper(CellStepper):
         for cell in cells:
             cell.runner = _BatchSlot(self.batched, self.slot[cell.index], template)
 
-    def actions(self, cells: list[Cell]) -> list:
+    def actions(self, cells: Sequence[FleetCell]) -> list:
         if not cells:
             return []
-        out = self.batched.step({self.slot[c.index]: c.obs for c in cells})
+        out = self.batched.step({self.slot[c.index]: c.obs for c in cast(Sequence[Cell], cells)})
         slots = [self.slot[c.index] for c in cells]
         return [out.steps[k] if k in out.steps else out.faults[k] for k in slots]
 
@@ -171,7 +172,7 @@ class CorrectionsWriter:
         self.log_path = self.path.with_suffix(".rollouts.jsonl")
         self.lock = threading.Lock()
 
-    def add(self, cell: Cell, correction, base, n_exec: int, human: str) -> None:
+    def add(self, cell: FleetCell, correction, base, n_exec: int, human: str) -> None:
         from terdagger.experiments.dagger import correction_episode
 
         arrays = cell.arrays()
@@ -206,11 +207,11 @@ class CorrectionsWriter:
 
 class Fleet:
     """The fleet's loop (module docstring). ``seeds[i]``: robot i's episode seeds, run in order. ``cells``: each a
-    ``Cell``, or a ``fleet.remote.RemoteCell`` (the same interface, forwarded to a Ray actor)."""
+    :class:`~terdagger.fleet.cell.FleetCell` (a ``Cell``, or a ``fleet.remote.RemoteCell`` forwarded to a Ray actor)."""
 
     def __init__(
         self,
-        cells: list[Cell],
+        cells: Sequence[FleetCell],
         seeds: list[list[int]],
         allocation: Allocation,
         *,
@@ -230,7 +231,7 @@ class Fleet:
             raise ValueError(f"{len(cells)} cells but seeds for {len(seeds)}")
         if reaction_delay_s < 0 or min_intervention_s < 0:
             raise ValueError("reaction_delay_s and min_intervention_s must be >= 0")
-        self.cells, self.seeds = cells, [list(s) for s in seeds]
+        self.cells, self.seeds = list(cells), [list(s) for s in seeds]
         self.allocation = allocation
         self.humans = [Human(j, "sim") for j in range(sim_humans)]
         self.humans += [Human(sim_humans + j, "dashboard") for j in range(dashboard_humans)]
@@ -340,7 +341,7 @@ class Fleet:
             self.tick += 1
             self.wall_s = time.perf_counter() - self.wall0
 
-    def _after_step(self, cell: Cell, result: str | None) -> None:
+    def _after_step(self, cell: FleetCell, result: str | None) -> None:
         """The fleet's part of a cell's policy step (``result`` as ``Cell.apply``'s): its score, its help request."""
         i = cell.index
         if not math.isnan(cell.last_score):
@@ -474,7 +475,7 @@ class Fleet:
         else:
             self.jog(robot, sm.d_xyz_m, sm.d_rot_rad)
 
-    def _teleop_step(self, cell: Cell) -> None:
+    def _teleop_step(self, cell: FleetCell) -> None:
         result = cell.teleop_step()
         if result is None:
             return

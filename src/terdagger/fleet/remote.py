@@ -18,12 +18,14 @@ A lost actor (its process or node died, ``ray.kill``) is one :class:`ActorLostEr
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Sequence
+from typing import Any, cast
 
 import numpy as np
 
 from terdagger.errors import UsageError
-from terdagger.fleet.cell import Alarm, Teleop
+from terdagger.experts import Correction, HumanModel
+from terdagger.fleet.cell import Alarm, FleetCell, Teleop
 from terdagger.fleet.fleet import CellStepper
 
 # the Cell methods the fleet (and its dashboard) calls on a cell outside the tick
@@ -167,7 +169,7 @@ class RemoteCell:
     def hold(self, score: float) -> None:
         self._call("hold", score)
 
-    def intervene_sim(self, human):
+    def intervene_sim(self, human: HumanModel) -> Correction:
         return self._call("intervene_sim", human)
 
     def teleop_begin(self) -> None:
@@ -179,7 +181,7 @@ class RemoteCell:
     def teleop_step(self) -> str | None:
         return self._call("teleop_step")
 
-    def hand_back(self):
+    def hand_back(self) -> Correction:
         return self._call("hand_back")
 
     def thumbnail(self) -> np.ndarray | None:
@@ -202,12 +204,12 @@ class RemoteStepper(CellStepper):
     def __init__(self, actors: list, groups: list[list[int]]) -> None:
         self.actors, self.groups = actors, groups
 
-    def actions(self, cells: list) -> list:
+    def actions(self, cells: Sequence[FleetCell]) -> list:
         raise TypeError("remote cells are stepped in their actors: use advance()")
 
-    def advance(self, cells: list) -> list[str | None]:
+    def advance(self, cells: Sequence[FleetCell]) -> list[str | None]:
         by_actor: dict[int, list[RemoteCell]] = {}
-        for c in cells:
+        for c in cast(Sequence[RemoteCell], cells):  # this stepper's cells are RemoteCells
             by_actor.setdefault(c.actor_index, []).append(c)
         refs = {k: self.actors[k].tick.remote([c.index for c in cs]) for k, cs in by_actor.items()}
         results: dict[int, str | None] = {}
@@ -224,7 +226,7 @@ class RemoteStepper(CellStepper):
             ray.kill(self.actors.pop())
 
 
-def remote_cells(spec, robots: int, cells_per_actor: int, base) -> tuple[list, RemoteStepper]:
+def remote_cells(spec, robots: int, cells_per_actor: int, base) -> tuple[list[RemoteCell], RemoteStepper]:
     """``(cells, stepper)`` of a fleet whose robots live in Ray actors of at most ``cells_per_actor`` cells
     (:func:`actor_groups`), each built from ``spec``; returns once every actor has built its cells. ``base``: the
     base policy, loaded here (the corrections writer's). Ray is the cluster in ``RAY_ADDRESS`` or a local one with

@@ -12,10 +12,16 @@ import secrets
 import signal
 import sys
 import threading
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from terdagger.errors import UsageError
+
+if TYPE_CHECKING:
+    from terdagger.fleet.cell import Cell, FleetCell
+    from terdagger.fleet.fleet import CellStepper
 
 
 def _interrupt(signum, frame) -> None:
@@ -82,7 +88,7 @@ def n_exec_of(base) -> int:
     return max(1, base.chunk_size // 2)
 
 
-def make_cells(spec: CellSpec, indices, base=None, residual=None):
+def make_cells(spec: CellSpec, indices, base=None, residual=None) -> tuple[list[Cell], CellStepper]:
     """``(cells, stepper)``: the cells of robots ``indices`` (each its own environment, runner and detector) and
     the ``CellStepper`` that steps them (one batched policy call per tick unless ``spec.batch`` is False).
     ``base`` / ``residual``: the loaded policies (None: load them from ``spec``)."""
@@ -119,6 +125,8 @@ def build_fleet(opts, writer=None, thresholds: dict[str, float] | None = None):
         thresholds = _thresholds(opts)
     spec = CellSpec.of(opts, thresholds)
     base, residual = load_policies(spec)  # here too with ray: checked once, and the corrections writer's base
+    cells: Sequence[FleetCell]
+    stepper: CellStepper
     if opts.backend == "ray":
         from terdagger.fleet.remote import remote_cells
 
