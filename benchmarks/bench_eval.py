@@ -10,9 +10,11 @@ if it exists, else an untrained base of the cpu profile's real size, and an untr
 (its output layers perturbed, so its correction is not exactly zero). Untrained policies reach no socket:
 every trial runs to the step limit, the longest an evaluation's trials can be.
 
-Both evaluations run in this process, on the same seeds, one after the other: ``speedup_vs_sequential`` is
-the per-trial wall-time ratio of ``--seq-trials`` trials one at a time (``batch=1``) over the same trials
-batched. ``eval_100_trials_s`` is the measured wall time of ``--trials`` batched trials when that is 100,
+Both evaluations run on the same seeds, one after the other: ``speedup_vs_sequential`` is the wall-time ratio
+of ``--seq-trials`` trials one at a time (``batch=1``) over the same trials batched, both in this process (one
+worker: a few seeds are a single job of the batched path, which would leave the second worker idle).
+``trials_per_job`` is how the ``--trials`` seeds split into the batched path's jobs (``_seed_jobs``), which the
+workers share. ``eval_100_trials_s`` is the measured wall time of ``--trials`` batched trials when that is 100,
 else it is absent and ``eval_trials_s`` (with ``trials``) says what ran. The share breakdown steps
 ``--batch`` environments in one process, timing the policy calls, the cameras' rendering and the rest of
 the environment step (physics, controller, sensors). The last line printed is one JSON object.
@@ -112,7 +114,7 @@ def main() -> None:
     args = ap.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
 
-    from terdagger.experiments.evaluate import EVAL_SEED0, evaluate_policy
+    from terdagger.experiments.evaluate import EVAL_SEED0, _seed_jobs, evaluate_policy
     from terdagger.experiments.parallel import shutdown_pools
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -127,8 +129,13 @@ def main() -> None:
         # start the pool and fill the workers' caches (policies, every slot's environment)
         run(args.batch, 2 * args.workers * args.batch, max_steps=2)
         run(1, args.workers, max_steps=2)
-        seq_s, seq = run(1, args.seq_trials)
-        bat_s, bat = run(args.batch, args.seq_trials)
+        run(args.batch, args.batch, max_steps=2, workers=1)  # and this process's
+        run(1, 1, max_steps=2, workers=1)
+        # batching itself, in one process: the batched path's jobs are blocks of JOB_BATCHES * batch seeds
+        # (evaluate._seed_jobs, fixed so a trial's batch does not depend on the workers), so a few seeds would be one
+        # job on one worker while one-at-a-time trials spread over both
+        seq_s, seq = run(1, args.seq_trials, workers=1)
+        bat_s, bat = run(args.batch, args.seq_trials, workers=1)
         same = sum(a == b for a, b in zip(seq.terminations, bat.terminations)) / len(seq.terminations)
         full_s, full = run(args.batch, args.trials)
         shutdown_pools()
@@ -143,6 +150,7 @@ def main() -> None:
         "batch": args.batch,
         "max_steps": args.max_steps,
         "trials": args.trials,
+        "trials_per_job": [len(j) for j in _seed_jobs(list(range(EVAL_SEED0, EVAL_SEED0 + args.trials)), args.batch)],
         "eval_trials_s": full_s,
         "mean_steps": sum(full.steps) / len(full.steps),
         "seq_trials": args.seq_trials,
