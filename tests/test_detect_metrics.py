@@ -234,3 +234,34 @@ def test_evaluate_split_errors_and_detectors() -> None:
     assert reps["force"].evaluation == reps["position"].evaluation
     np.testing.assert_array_equal(reps["force"].evaluation_idx, reps["position"].evaluation_idx)
     assert reps["force"].lead_times_s.shape == (failed[reps["force"].evaluation_idx].sum(),)
+
+
+def test_detection_at_dev_thresholds_follows_the_trusted_definitions_on_a_hand_case():
+    """Five episodes, thresholds given (as the dev episodes give them): counts worked out by hand."""
+    from terdagger.experiments.detection import detection_at
+
+    def ep(outcome, force, stalled, stall):
+        return {"outcome": outcome, "traces": {"force": [0.0, force], "force_stalled": [stalled], "stall": [stall]}}
+
+    episodes = [
+        ep("success", 0.5, 0.0, 0.0),
+        ep("jam", 2.0, 3.0, 0.0),
+        ep("timeout_no_contact", 0.1, 0.0, 5.0),
+        ep("success", 1.5, 0.2, 0.0),  # a false alarm of the force detector
+        ep("timeout_contact", 1.2, 0.1, 0.5),
+    ]
+    rep = detection_at(episodes, {"force": 1.0, "force_stalled": 1.0, "stall": 2.0})
+    assert rep["episodes"] == 5 and rep["by_outcome"] == {"success": 2, "jam": 1, "timeout_contact": 1,
+                                                          "timeout_no_contact": 1}  # fmt: skip
+    f = rep["force"]
+    assert (f["alarmed"], f["false_alarms"]) == (3, 1)
+    assert f["precision"] == 2 / 3 and f["recall"] == 1.0 and f["failure_recall"] == 2 / 3
+    assert f["false_alarms_per_success"] == 0.5 and f["catches"] == ["jam"] and f["threshold"] == 1.0
+    fs, st, both = rep["force_stalled"], rep["stall"], rep["force_stalled+stall"]
+    assert (fs["alarmed"], fs["precision"], fs["recall"], fs["failure_recall"]) == (1, 1.0, 1.0, 1 / 3)
+    assert (st["alarmed"], st["precision"], st["recall"], st["catches"]) == (1, 1.0, 1.0, ["timeout_no_contact"])
+    assert (both["alarmed"], both["precision"], both["recall"], both["failure_recall"]) == (2, 1.0, 1.0, 2 / 3)
+    assert both["false_alarms_per_success"] == 0.0
+    # a detector whose dev episodes gave no threshold is left out, and so is the combination
+    partial = detection_at(episodes, {"force": 1.0, "force_stalled": None, "stall": 2.0})
+    assert set(partial) == {"episodes", "by_outcome", "force", "stall"}

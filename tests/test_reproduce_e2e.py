@@ -96,9 +96,14 @@ def test_reproduce_tiny_runs_the_protocol_and_records_it(tmp_path):
         assert (got["only_ter"], got["only_baseline"], got["pairs"]) == (n10, n01, 4)
         assert got["p"] == pytest.approx(ref, abs=1e-12) and got["p"] == mcnemar_exact(ter, theirs)["p"]
     # the sealed log and the ledger hold each test evaluation once: one line per evaluation stage
-    evals = [n for n in ledger["stages"] if "/test/" in n]
+    evals = [n for n in ledger["stages"] if "/test/" in n or n.endswith("/detection/test")]
     log = read_log(tmp_path / "res" / "sealed_evals.jsonl")
-    assert len(log) == len(ledger["test_evaluations"]) == len(evals) == 2 * len(methods) + 4  # + budget @2
+    assert len(log) == len(ledger["test_evaluations"]) == len(evals) == 2 * len(methods) + 4 + 2  # budget @2, detection
+    # the detectors on the base's test-seed rollouts, at the dev episodes' thresholds
+    for k in ("0", "1"):
+        det = summary["detection_test"]["usb"][k]
+        assert det["thresholds"]["force"] == summary["detection"]["usb"][k]["force_threshold"]
+        assert len(det["outcomes"]) == 2 and det["detectors"]["force"]["catches"] == ["jam"]
     assert all(e["first_seed"] == 1_000_000 and e["trials"] == 2 and e["by"] == "terdagger reproduce" for e in log)
     # the budget table: 1 and 2 corrections, the interventions and the human's seconds behind them
     bt = summary["budget_table"]["usb"]
@@ -113,7 +118,7 @@ def test_reproduce_tiny_runs_the_protocol_and_records_it(tmp_path):
     assert cp[0] == "usb/demos" and all(a in summary["stages"][b]["inputs"] for a, b in zip(cp, cp[1:]))
     report = (res / "report.md").read_text()
     for heading in ("## Protocol", "## Table 1", "## Significance", "## Test evaluations per cell", "## Budget table",
-                    "Critical path", "## Detection (dev episodes"):  # fmt: skip
+                    "Critical path", "## Detection (dev episodes", "## Detection on test seeds"):  # fmt: skip
         assert heading in report
     assert len(json.loads((res / "graph.json").read_text())) == len(ledger["stages"])
     # a second run: every stage done, no test seed evaluated again

@@ -216,6 +216,41 @@ def outcome_detectors(episodes: list[dict], margin: float = THRESHOLD_MARGIN) ->
     return out
 
 
+TEST_DETECTORS = {  # name -> the failures whose recall is reported (the trusted-reproduction definitions)
+    "force": ("jam",),
+    "force_stalled": ("jam",),
+    "stall": ("timeout_no_contact",),
+    "force_stalled+stall": ("jam", "timeout_no_contact"),
+}
+
+
+def detection_at(episodes: list[dict], thresholds: dict[str, float | None]) -> dict:
+    """The detectors on ``episodes`` (base rollouts without intervention, e.g. on test seeds) at ``thresholds``
+    chosen elsewhere (dev episodes), by the trusted-reproduction definitions (:func:`outcome_report`): an episode
+    is alarmed when its score passed the threshold before it ended (its trace ends at the termination);
+    precision = alarmed failures / alarmed episodes; recall of the failures each detector is for (``force`` and
+    ``force_stalled``: jams; ``stall``: timeouts that never touched anything; the combined detector: both); false
+    alarms per episode that succeeded. ``failure_recall``: of every failure. A detector without a threshold or
+    without traces is left out."""
+    outs = [e.get("outcome") or OUTCOMES[-1] for e in episodes]
+    failures = tuple(k for k in OUTCOMES if k != "success")
+    flags: dict[str, np.ndarray] = {}
+    for name in ("force", *OUTCOME_DETECTORS):
+        c = thresholds.get(name)
+        if c is not None and all(name in e["traces"] for e in episodes):
+            flags[name] = np.array([max(e["traces"][name], default=0.0) > c for e in episodes])
+    parts = "force_stalled+stall".split("+")
+    if all(n in flags for n in parts):
+        flags["force_stalled+stall"] = np.logical_or.reduce([flags[n] for n in parts])
+    out: dict = {"episodes": len(episodes), "by_outcome": {k: outs.count(k) for k in OUTCOMES if k in outs}}
+    for name, flagged in flags.items():
+        rep = outcome_report(flagged, outs, TEST_DETECTORS[name])
+        rep["failure_recall"] = outcome_report(flagged, outs, failures)["recall"]
+        threshold = thresholds.get(name) if name in thresholds else None
+        out[name] = {"threshold": threshold, "catches": list(TEST_DETECTORS[name]), **rep}
+    return out
+
+
 def markdown(summary: dict) -> str:
     t = summary["task"]
     lines = [f"## Failure detection, {t} ({summary['episodes']} episodes, {summary['failures']} failures)", ""]

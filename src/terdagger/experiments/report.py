@@ -69,6 +69,61 @@ def _tuning_section(summary: dict) -> list[str]:
     return [*L, ""]
 
 
+def _test_detection_section(summary: dict) -> list[str]:
+    """The detectors on the base's test-seed rollouts at the dev thresholds (``detection.detection_at``)."""
+    rows = [
+        [t, k, name, *_detection_cells(v)]
+        for t, by_seed in summary.get("detection_test", {}).items()
+        for k, d in by_seed.items()
+        for name, v in d["detectors"].items()
+    ]
+    if not rows:
+        return []
+    counts = "; ".join(
+        f"{t} s{k}: " + ", ".join(f"{n} {o}" for o, n in d["by_outcome"].items())
+        for t, by_seed in summary["detection_test"].items()
+        for k, d in by_seed.items()
+    )
+    return [
+        "",
+        "## Detection on test seeds (thresholds from dev episodes)",
+        "",
+        "The base policy's own rollouts of the sealed test seeds, no intervention (one environment at a time), each "
+        "detector at the threshold its dev episodes gave. An episode is alarmed when its score passed the threshold "
+        "before it ended; precision = alarmed failures / alarmed episodes; recall of the failures the detector is "
+        "for (force and force_stalled: jams; stall: timeouts that never touched anything; the combined: both); a "
+        "false alarm is an alarmed episode that succeeded, counted per episode. Target (issue 33): the force "
+        f"detector at >= 95 % precision and 100 % recall on jams. Episodes: {counts}.",
+        "",
+        *_table(
+            [
+                "task",
+                "seed",
+                "detector",
+                "threshold",
+                "precision",
+                "recall (its failures)",
+                "recall (all failures)",
+                "false alarms / success",
+            ],  # fmt: skip
+            rows,
+        ),
+    ]
+
+
+def _detection_cells(v: dict) -> list[str]:
+    def pct(x) -> str:
+        return "–" if x is None else f"{100 * x:.0f} %"
+
+    return [
+        "–" if v.get("threshold") is None else f"{v['threshold']:.4g}",
+        pct(v.get("precision")) + f" ({v.get('alarmed', 0)} alarmed)",
+        pct(v.get("recall")) + f" ({'/'.join(v.get('catches', []))})",
+        pct(v.get("failure_recall")),
+        "–" if v.get("false_alarms_per_success") is None else f"{v['false_alarms_per_success']:.2f}",
+    ]
+
+
 def report_markdown(summary: dict, res_dir: Path) -> str:
     tasks = summary["tasks"]
     proto = summary["protocol"]
@@ -223,6 +278,7 @@ def report_markdown(summary: dict, res_dir: Path) -> str:
                 f"- {t}, seed {k}: {d['failures']} failures in {d['episodes']} episodes; {dets or 'no table'}; "
                 f"force threshold {d['force_threshold']:.4g}" + (f" ({d['note']})" if d.get("note") else "")
             )
+    L += _test_detection_section(summary)
     L += [
         "",
         "## Interventions (the collections of Table 1's corrections)",

@@ -187,6 +187,48 @@ def _detect(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path]) -> di
     return json.loads(json.dumps({"summary": summary, "force_threshold": force, "note": note}, default=float))
 
 
+def _test_detection(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path]) -> dict:
+    """The detectors on the base's own rollouts of the sealed test seeds (no intervention), at the thresholds the
+    dev episodes gave (``inputs["detect"]``): ``detection.detection_at``. Logged as one evaluation on test seeds
+    (the base's rollouts here run one environment at a time, so their outcomes can differ from the Base cell's
+    batched ones in a few trials)."""
+    from terdagger.experiments.detection import OUTCOME_DETECTORS, detection_at, run_detection_episodes
+    from terdagger.experiments.sealed import configuration_id, log_sealed
+
+    dev = inputs["detect"][0]
+    found = dev["summary"].get("detectors", {})
+    thresholds = {"force": dev["force_threshold"], **{n: found.get(n, {}).get("threshold") for n in OUTCOME_DETECTORS}}
+    policy = inputs["policy"][0]["path"]
+    seed0 = sealed_seeds(p["trials"], p["test_range"])[0] if p["sealed"] else DEV_SEED0
+    episodes = run_detection_episodes(
+        p["task"], policy, p["trials"], seed0, workers=ctx.workers, threads=1, max_steps=p["max_steps"],
+        backend=ctx.backend, sealed=p["sealed"],
+    )  # fmt: skip
+    report = detection_at(episodes, thresholds)
+    out = {
+        "seeds": [e["seed"] for e in episodes],
+        "outcomes": [e["outcome"] for e in episodes],
+        "thresholds": thresholds,
+        "detectors": {k: v for k, v in report.items() if k not in ("episodes", "by_outcome")},
+        "by_outcome": report["by_outcome"],
+    }
+    if p["sealed"]:
+        assert ctx.sealed_log is not None
+        conf = configuration_id(policy, [], {"max_steps": p["max_steps"], "detectors": thresholds})
+        entry = log_sealed(
+            ctx.sealed_log,
+            task=p["task"],
+            configuration=conf,
+            seeds=out["seeds"],
+            success=[o == "success" for o in out["outcomes"]],
+            by="terdagger reproduce",
+            label=p["stage"],
+        )
+        Ledger(ctx.ledger).record_test_evaluation({**entry, "stage": p["stage"]})
+        out["configuration"] = conf
+    return json.loads(json.dumps(out, default=float))
+
+
 def _intervention_stats(store_path: str | Path) -> dict:
     """How a collection went (``dagger.rollout_stats``: rollouts, answered interventions, false alarms), its
     stored corrections, and the human's takeover time: the steps under human control / fps [s]."""
@@ -595,6 +637,22 @@ def build_graph(cfg: ReproduceConfig) -> Graph:
             )
             corr = b.corrections(task, k, f"{P}/ter/corrections", base, "force", detect=detect, part="main")
             b.evaluate(task, k, "Base", base, video=video)
+            b.add(
+                name=f"{P}/detection/test",
+                fn=_test_detection,
+                params={
+                    "task": task,
+                    "trials": cfg.trials,
+                    "sealed": cfg.eval_on == "test",
+                    "test_range": cfg.test_range,
+                    "max_steps": cfg.max_steps,
+                    "stage": f"{P}/detection/test",
+                },
+                inputs=(("policy", base), ("detect", detect)),
+                task=task,
+                seed=k,
+                cost=3.0,
+            )
 
             def residual_data(regions, n, *, method, part, rnd=1):
                 prefix = f"{P}/ter" if rnd == 1 else f"{P}/ter/round{rnd}"
@@ -870,6 +928,7 @@ def build_summary(cfg: ReproduceConfig, graph: Graph, ledger: dict, sealed_log: 
         "budget_table": {},
         "mcnemar": {},
         "detection": {},
+        "detection_test": {},  # per task and training seed: the detectors on test seeds at the dev thresholds
         "interventions": {},
         "outcomes": {},
         "by_socket_y": {},
@@ -950,8 +1009,12 @@ def build_summary(cfg: ReproduceConfig, graph: Graph, ledger: dict, sealed_log: 
             }
         # detection, interventions and budgets
         s["detection"][task] = {}
+        s["detection_test"][task] = {}
         s["interventions"][task] = {}
         for k in seeds:
+            on_test = status.output(f"{task}/s{k}/detection/test")
+            if on_test is not None:
+                s["detection_test"][task][str(k)] = {key: v for key, v in on_test.items() if key != "seeds"}
             det = status.output(f"{task}/s{k}/detect")
             if det is not None:
                 d = det["summary"]
