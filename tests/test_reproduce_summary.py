@@ -28,6 +28,15 @@ def _fake_output(stage, rng, trials):
         det = {"threshold": 1.0, "precision": 0.5, "recall": 1.0, "tp": 1, "fp": 1, "fn": 0, "tn": 0}
         return {"summary": {"episodes": 2, "failures": 1, "detectors": {"force": det}}, "force_threshold": 1.0,
                 "note": None}  # fmt: skip
+    if fn is rp._test_detection:
+        from terdagger.experiments.detection import detection_at
+
+        outcomes = ["success" if x else "jam" for x in rng.random(trials) < 0.5]
+        eps = [{"outcome": o, "traces": {"force": [2.0 if o == "jam" else 0.5]}} for o in outcomes]
+        rep = detection_at(eps, {"force": 1.0, "force_stalled": None, "stall": None})
+        return {"outcomes": outcomes, "thresholds": {"force": 1.0, "force_stalled": None, "stall": None},
+                "detectors": {"force": rep["force"]}, "by_outcome": rep["by_outcome"],
+                "configuration": f"conf-{stage.name}"}  # fmt: skip
     if fn is rp._corrections:
         return {"path": stage.outputs[0], "interventions": {"rollouts": 3, "interventions": 2, "corrections": 1,
                 "successful_corrections": 1, "oracle_false_alarms": 1, "no_alarm_success": 1, "no_alarm_failure": 0,
@@ -110,6 +119,9 @@ def test_an_unfinished_cell_is_none_and_the_report_renders(summary, tmp_path):
     cfg, graph, ledger, s = summary
     report = report_markdown(s, tmp_path)
     assert "## Significance" in report and "Critical path" in report and "(paper: real only)" not in report
+    force = s["detection_test"]["usb"]["0"]["detectors"]["force"]  # the fake jams score 2.0, the successes 0.5
+    assert force["recall"] == 1.0 and force["precision"] == 1.0 and force["false_alarms"] == 0
+    assert "## Detection on test seeds" in report and "| usb | 0 | force | 1 | 100 % (" in report
     del ledger["stages"]["usb/s1/test/Retrain"]
     partial = rp.build_summary(cfg, graph, ledger, None)
     assert not partial["complete"] and partial["table1"]["usb"]["Retrain"] is None

@@ -152,6 +152,8 @@ def test_the_summary_and_report_list_what_each_method_tried_and_kept(tmp_path):
             out = tuning.select_candidate(None, dict(st.params), inputs, [])
         elif st.fn is rp._detect:
             out = {"summary": {"episodes": 1, "failures": 1, "detectors": {}}, "force_threshold": 1.0, "note": None}
+        elif st.fn is rp._test_detection:
+            out = {"outcomes": ["jam"], "thresholds": {"force": 1.0}, "by_outcome": {"jam": 1}, "detectors": {}}
         elif st.fn is rp._corrections:
             out = {"path": st.outputs[0], "interventions": {"rollouts": 1, "interventions": 1, "corrections": 1,
                                                             "oracle_false_alarms": 0, "human_s": 1.0}}  # fmt: skip
