@@ -549,8 +549,9 @@ def _list_flags(cls: type) -> set[str]:
     import typing
 
     flags: set[str] = set()
+    hints = typing.get_type_hints(cls, include_extras=True)
     for f in fields(cls):
-        hint = typing.get_type_hints(cls, include_extras=True)[f.name]
+        hint = hints[f.name]
         extras: tuple = ()
         if typing.get_origin(hint) is Annotated:
             hint, *rest = typing.get_args(hint)

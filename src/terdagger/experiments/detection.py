@@ -239,15 +239,13 @@ def detection_at(episodes: list[dict], thresholds: dict[str, float | None]) -> d
         c = thresholds.get(name)
         if c is not None and all(name in e["traces"] for e in episodes):
             flags[name] = np.array([max(e["traces"][name], default=0.0) > c for e in episodes])
-    parts = "force_stalled+stall".split("+")
-    if all(n in flags for n in parts):
-        flags["force_stalled+stall"] = np.logical_or.reduce([flags[n] for n in parts])
+    if all(n in flags for n in OUTCOME_DETECTORS):
+        flags["+".join(OUTCOME_DETECTORS)] = np.logical_or.reduce([flags[n] for n in OUTCOME_DETECTORS])
     out: dict = {"episodes": len(episodes), "by_outcome": {k: outs.count(k) for k in OUTCOMES if k in outs}}
     for name, flagged in flags.items():
         rep = outcome_report(flagged, outs, TEST_DETECTORS[name])
         rep["failure_recall"] = outcome_report(flagged, outs, failures)["recall"]
-        threshold = thresholds.get(name) if name in thresholds else None
-        out[name] = {"threshold": threshold, "catches": list(TEST_DETECTORS[name]), **rep}
+        out[name] = {"threshold": thresholds.get(name), "catches": list(TEST_DETECTORS[name]), **rep}
     return out
 
 

@@ -112,14 +112,11 @@ def _test_detection_section(summary: dict) -> list[str]:
 
 
 def _detection_cells(v: dict) -> list[str]:
-    def pct(x) -> str:
-        return "–" if x is None else f"{100 * x:.0f} %"
-
     return [
         "–" if v.get("threshold") is None else f"{v['threshold']:.4g}",
-        pct(v.get("precision")) + f" ({v.get('alarmed', 0)} alarmed)",
-        pct(v.get("recall")) + f" ({'/'.join(v.get('catches', []))})",
-        pct(v.get("failure_recall")),
+        _pct(v.get("precision")) + f" ({v.get('alarmed', 0)} alarmed)",
+        _pct(v.get("recall")) + f" ({'/'.join(v.get('catches', []))})",
+        _pct(v.get("failure_recall")),
         "–" if v.get("false_alarms_per_success") is None else f"{v['false_alarms_per_success']:.2f}",
     ]
 

@@ -193,7 +193,7 @@ def _test_detection(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path
     (the base's rollouts here run one environment at a time, so their outcomes can differ from the Base cell's
     batched ones in a few trials)."""
     from terdagger.experiments.detection import OUTCOME_DETECTORS, detection_at, run_detection_episodes
-    from terdagger.experiments.sealed import configuration_id, log_sealed
+    from terdagger.experiments.sealed import configuration_id
 
     dev = inputs["detect"][0]
     found = dev["summary"].get("detectors", {})
@@ -213,19 +213,10 @@ def _test_detection(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path
         "by_outcome": report["by_outcome"],
     }
     if p["sealed"]:
-        assert ctx.sealed_log is not None
         conf = configuration_id(policy, [], {"max_steps": p["max_steps"], "detectors": thresholds})
-        entry = log_sealed(
-            ctx.sealed_log,
-            task=p["task"],
-            configuration=conf,
-            seeds=out["seeds"],
-            success=[o == "success" for o in out["outcomes"]],
-            by="terdagger reproduce",
-            label=p["stage"],
+        out["configuration"] = _log_test_evaluation(
+            ctx, p, conf, out["seeds"], [o == "success" for o in out["outcomes"]]
         )
-        Ledger(ctx.ledger).record_test_evaluation({**entry, "stage": p["stage"]})
-        out["configuration"] = conf
     return json.loads(json.dumps(out, default=float))
 
 
@@ -303,7 +294,7 @@ def _evaluate(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path]) -> 
     """One cell for one training seed: ``trials`` trials on the sealed test range (logged to the sealed log and
     the ledger: the report counts them per cell), or on dev seeds (``eval_on="dev"``, nothing sealed)."""
     from terdagger.experiments.evaluate import evaluate_policy
-    from terdagger.experiments.sealed import configuration_id, log_sealed
+    from terdagger.experiments.sealed import configuration_id
     from terdagger.experiments.tuning import epoch_checkpoint
 
     policy = inputs["policy"][0]["path"]
@@ -331,21 +322,29 @@ def _evaluate(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path]) -> 
     )
     out = ev.to_json()
     if p["sealed"]:
-        assert ctx.sealed_log is not None  # (reproduce's context() sets it)
         # the options as `terdagger eval --sealed` names them: the same configuration gets the same id
         conf = configuration_id(policy, residual, {"max_steps": p["max_steps"], "seam_blend_steps": 0})
-        entry = log_sealed(
-            ctx.sealed_log,
-            task=p["task"],
-            configuration=conf,
-            seeds=ev.seeds,
-            success=ev.success,
-            by="terdagger reproduce",
-            label=p["stage"],
-        )
-        Ledger(ctx.ledger).record_test_evaluation({**entry, "stage": p["stage"]})
-        out["configuration"] = conf
+        out["configuration"] = _log_test_evaluation(ctx, p, conf, ev.seeds, ev.success)
     return json.loads(json.dumps(out, default=float))
+
+
+def _log_test_evaluation(ctx: StageContext, p: dict, conf: str, seeds: list[int], success: list[bool]) -> str:
+    """Record stage ``p["stage"]``'s evaluation of configuration ``conf`` on test seeds: in the sealed log and the
+    ledger (the report counts them per configuration). Returns ``conf``."""
+    from terdagger.experiments.sealed import log_sealed
+
+    assert ctx.sealed_log is not None  # (reproduce's context() sets it)
+    entry = log_sealed(
+        ctx.sealed_log,
+        task=p["task"],
+        configuration=conf,
+        seeds=seeds,
+        success=success,
+        by="terdagger reproduce",
+        label=p["stage"],
+    )
+    Ledger(ctx.ledger).record_test_evaluation({**entry, "stage": p["stage"]})
+    return conf
 
 
 def _publish(ctx: StageContext, p: dict, inputs: dict, outputs: list[Path]) -> dict:
